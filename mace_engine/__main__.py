@@ -1,0 +1,3 @@
+from mace_engine.cli.main import main
+
+raise SystemExit(main())

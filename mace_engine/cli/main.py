@@ -1,0 +1,39 @@
+"""Entry point of the ``mace`` command."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from mace_engine import __version__, progress
+from mace_engine.cli import demo, info, synth
+from mace_engine.errors import MaceError
+
+COMMANDS = (synth, info, demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mace", description="MACE: localize photos in large scenes and splat them.")
+    p.add_argument("--version", action="version", version=f"mace {__version__}")
+    p.add_argument("--progress", choices=progress.MODES, default="bar",
+                   help="progress as a bar on stderr (default), JSON lines on stdout, or none")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for cmd in COMMANDS:
+        cmd.register(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    progress.set_mode(args.progress)
+    try:
+        return args.func(args)
+    except MaceError as e:
+        print(f"mace {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mace {args.command}: interrupted", file=sys.stderr)
+        return 130

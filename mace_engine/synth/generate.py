@@ -1,0 +1,120 @@
+"""``mace synth``: build a scene spec, render it with Blender in a child process, write the ACE layout.
+
+Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections),
+``{train,test}/{rgb/*.png, depth/*.npy, poses/*.txt, calibration/*.txt}``. Written atomically: an
+interrupted run leaves the previous ``OUT`` as it was.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mace_engine.atomic import atomic_dir
+from mace_engine.data.readers.textfiles import write_matrix
+from mace_engine.errors import MaceError
+from mace_engine.progress import Progress
+from mace_engine.synth.presets import PRESETS
+from mace_engine.synth.spec import SPEC_VERSION, build_spec
+
+log = logging.getLogger(__name__)
+RENDER_SCRIPT = Path(__file__).with_name("render_blender.py")
+PROGRESS_PREFIX = "@@MACE "
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """``blender``: a Blender executable (run as ``blender -b -P``); ``None`` runs the render script with
+    ``python`` (the engine's own interpreter by default), which needs the ``bpy`` module."""
+
+    preset: str = "tiny"
+    seed: int = 0
+    out: Path | None = None
+    blender: str | None = None
+    python: str = sys.executable
+    force: bool = False
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("MACE_CACHE", Path.home() / ".cache" / "mace"))
+
+
+def default_out(preset: str, seed: int) -> Path:
+    return default_cache_dir() / "synth" / f"{preset}-seed{seed}-v{SPEC_VERSION}"
+
+
+def is_complete(out: Path, spec: dict) -> bool:
+    try:
+        return json.loads((out / "scene.json").read_text()) == spec and (out / "checks.json").is_file()
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _render_command(cfg: SynthConfig, spec_path: Path, out: Path) -> list[str]:
+    if cfg.blender:
+        return [cfg.blender, "-b", "--factory-startup", "-P", str(RENDER_SCRIPT), "--", str(spec_path), str(out)]
+    return [cfg.python, str(RENDER_SCRIPT), "--", str(spec_path), str(out)]
+
+
+def _run_renderer(cmd: list[str], n_frames: int, log_path: Path) -> None:
+    tail: deque[str] = deque(maxlen=30)
+    with Progress("render", n_frames) as bar, open(log_path, "w") as logf:
+        try:
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        except OSError as e:
+            raise MaceError(f"cannot start the renderer {cmd[0]!r}: {e.strerror}") from None
+        try:
+            for line in proc.stdout:
+                logf.write(line)
+                if line.startswith(PROGRESS_PREFIX):
+                    bar.update_to(json.loads(line[len(PROGRESS_PREFIX):])["done"])
+                else:
+                    tail.append(line.rstrip())
+        except BaseException:
+            proc.kill()
+            raise
+        finally:
+            proc.wait()
+    if proc.returncode != 0:
+        detail = next((l for l in reversed(tail) if "Error" in l or "error" in l), tail[-1] if tail else "")
+        hint = " (is the bpy module installed? pip install bpy==5.0.1, or pass --blender PATH)" \
+            if "No module named 'bpy'" in "\n".join(tail) else ""
+        raise MaceError(f"the renderer failed with exit code {proc.returncode}: {detail}{hint}")
+
+
+def write_ace_text(spec: dict, out: Path) -> None:
+    """Poses (camera-to-world, OpenCV axes) and calibration (3x3 K) files for every frame."""
+    for fr in spec["frames"]:
+        base = out / fr["split"]
+        for sub in ("poses", "calibration"):
+            (base / sub).mkdir(parents=True, exist_ok=True)
+        write_matrix(base / "poses" / f"{fr['name']}.txt", np.array(fr["c2w"]))
+        write_matrix(base / "calibration" / f"{fr['name']}.txt", np.array(fr["K"]))
+
+
+def generate(cfg: SynthConfig) -> Path:
+    """Render the scene unless an identical one is already at ``cfg.out``; returns its folder."""
+    if cfg.preset not in PRESETS:
+        raise MaceError(f"unknown preset {cfg.preset!r} (known: {', '.join(PRESETS)})")
+    spec = build_spec(PRESETS[cfg.preset], cfg.seed)
+    out = Path(cfg.out) if cfg.out else default_out(cfg.preset, cfg.seed)
+    if not cfg.force and is_complete(out, spec):
+        log.info("scene %s seed %d already rendered at %s", cfg.preset, cfg.seed, out)
+        return out
+    log.info("rendering scene %s (seed %d, %d frames) into %s", cfg.preset, cfg.seed, len(spec["frames"]), out)
+    with atomic_dir(out) as tmp:
+        spec_path = tmp / "scene.json"
+        spec_path.write_text(json.dumps(spec))
+        write_ace_text(spec, tmp)
+        _run_renderer(_render_command(cfg, spec_path, tmp), len(spec["frames"]), tmp / "render.log")
+        for fr in spec["frames"]:
+            if not (tmp / fr["split"] / "rgb" / f"{fr['name']}.png").is_file():
+                raise MaceError(f"the renderer finished without writing {fr['split']}/rgb/{fr['name']}.png")
+    return out
