@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import rotation_error
+from export.conventions import project_to_so3, rotation_error
 from mace_engine.errors import DatasetError
 
 SPLITS = ("train", "test")
@@ -94,12 +94,19 @@ class Capture:
         return np.array([f.center_3 for f in frames]).reshape(-1, 3)
 
     def validate(self, require_splits: tuple[str, ...] = SPLITS) -> "Capture":
-        """Check every frame (finite rigid pose, positive focal, positive size) and non-empty splits."""
+        """Check every frame (finite rigid pose, positive focal, positive size) and non-empty splits;
+        rotations are then projected onto SO(3)."""
         for f in self.frames:
             validate_frame(f)
         for s in require_splits:
             if not self.split(s):
                 raise DatasetError(self.root, f"the {s!r} split is empty ({self.format} format)")
+        # Rigid within tolerance: snap to an exact rotation, so every format (quaternions included)
+        # describes the same pose; ground-truth files are often orthonormal only to ~1e-6.
+        for f in self.frames:
+            c2w = np.array(f.c2w_44, dtype=np.float64)
+            c2w[:3, :3] = project_to_so3(c2w[:3, :3])
+            object.__setattr__(f, "c2w_44", c2w)
         names = [f.name for f in self.frames]
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})[0]

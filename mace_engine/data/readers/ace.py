@@ -1,6 +1,6 @@
 """ACE / DSAC* layout: ``train|test/{rgb,poses,calibration}[/depth]/``.
 
-Files pair by the part of the file name before the first dot (``0000.jpg`` / ``0000.txt``, or 7-Scenes'
+Frame names are ``split/file`` (files may repeat across splits). Files pair by the part of the file name before the first dot (``0000.jpg`` / ``0000.txt``, or 7-Scenes'
 ``frame-000000.color.png`` / ``frame-000000.pose.txt``). Poses: 4x4 camera-to-world, OpenCV axes.
 Calibration: a 3x3 K (OpenCV pixel convention) or a single focal length, principal point at the image
 centre ((w - 1) / 2, (h - 1) / 2 in OpenCV's convention). Optional ``depth/KEY.npy``: planar z, float32.
@@ -72,7 +72,7 @@ def read(root: Path, options: ReadOptions = ReadOptions()) -> Capture:
         for key, image_path in rgb.items():
             w, h = image_size(image_path)
             frames.append(Frame(
-                name=image_path.name, split=split, image_path=image_path, width=w, height=h,
+                name=f"{split}/{image_path.name}", split=split, image_path=image_path, width=w, height=h,
                 K_33=_intrinsics(calib[key], w, h), c2w_44=read_matrix(poses[key], (4, 4)),
                 depth_path=depth.get(key)))
     if not frames:

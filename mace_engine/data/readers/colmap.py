@@ -127,7 +127,7 @@ def _read_images_txt(path: Path) -> list[tuple[int, np.ndarray, np.ndarray, int,
 # ---------------------------------------------------------------- binary
 
 def _unpack(fid: BinaryIO, fmt: str, path: Path):
-    size = struct.calcsize(fmt)
+    size = struct.calcsize("<" + fmt)
     data = fid.read(size)
     if len(data) != size:
         raise DatasetError(path, "file is truncated")

@@ -1,0 +1,51 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mace_engine.cli.main import build_parser
+from tests.conftest import shared_path
+
+
+def mace(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "mace_engine", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_on_every_subcommand():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert {"synth", "info", "demo"} <= set(sub.choices)
+    for name in sub.choices:
+        r = mace(name, "--help")
+        assert r.returncode == 0 and "usage: mace " + name in r.stdout
+
+
+def test_info_json_contract_strecha():
+    root = shared_path("strecha", "fountain-P11")
+    r = mace("info", str(root), "--json")
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)
+    assert data["format"] == "ace" and len(data["frames"]) == 11
+    f = next(f for f in data["frames"] if f["name"] == "train/0000.jpg")
+    assert set(f) >= {"name", "split", "width", "height", "K", "c2w"}
+    assert np.allclose(f["K"], np.loadtxt(root / "train" / "calibration" / "0000.txt"))
+    assert np.allclose(f["c2w"], np.loadtxt(root / "train" / "poses" / "0000.txt"), atol=1e-5)
+
+
+def test_info_json_contract_fox_portrait():
+    r = mace("info", str(shared_path("fox")), "--json", "--test-every", "0")
+    data = json.loads(r.stdout)
+    assert data["format"] == "transforms" and {f["split"] for f in data["frames"]} == {"train"}
+    assert all((f["width"], f["height"]) == (540, 960) for f in data["frames"])
+
+
+def test_info_text_tiny(tiny_scene):
+    r = mace("info", str(tiny_scene))
+    assert r.returncode == 0 and "format   ace" in r.stdout and "with depth" in r.stdout
+
+
+@pytest.mark.parametrize("args", [("info", "/no/such/folder"), ("synth", "--preset", "huge")])
+def test_bad_arguments_fail_cleanly(args):
+    r = mace(*args)
+    assert r.returncode == 2 and r.stderr.strip()

@@ -1,0 +1,45 @@
+"""Image decoding (grayscale, RGBA, 16-bit) and exact working-resolution intrinsics (portrait too)."""
+import numpy as np
+import pytest
+from PIL import Image
+
+from mace_engine.data import Frame
+from mace_engine.data.images import load_frame_image, read_rgb, scale_intrinsics, working_size
+
+
+@pytest.mark.parametrize("mode", ["L", "RGBA", "I;16", "RGB"])
+def test_modes_decode_to_rgb8(tmp_path, mode):
+    arr = {"L": np.full((8, 10), 128, np.uint8), "RGBA": np.full((8, 10, 4), 200, np.uint8),
+           "I;16": np.full((8, 10), 65535, np.uint16), "RGB": np.full((8, 10, 3), 7, np.uint8)}[mode]
+    path = tmp_path / "x.png"
+    Image.fromarray(arr).save(path)
+    out = read_rgb(path)
+    assert out.shape == (8, 10, 3) and out.dtype == np.uint8
+    assert out[0, 0, 0] == {"L": 128, "RGBA": 200, "I;16": 255, "RGB": 7}[mode]
+
+
+@pytest.mark.parametrize("size", [(540, 960), (960, 540), (640, 480)])
+def test_working_resolution_keeps_projection(size):
+    w, h = size
+    K = np.array([[700.0, 0, 0.47 * w], [0, 690.0, 0.53 * h], [0, 0, 1]])
+    dst = working_size(w, h, 480)
+    assert min(dst) == 480 and abs(dst[0] / dst[1] - w / h) < 0.01
+    K2 = scale_intrinsics(K, (w, h), dst)
+    # A 3D point's pixel maps like the image: u' + 0.5 = s (u + 0.5), per axis.
+    X = np.array([0.3, -0.2, 2.0])
+    uv = (K @ X)[:2] / X[2]
+    uv2 = (K2 @ X)[:2] / X[2]
+    s = np.array(dst) / np.array([w, h])
+    assert np.allclose(uv2 + 0.5, s * (uv + 0.5), atol=1e-9)
+
+
+def test_load_frame_image_portrait(tmp_path):
+    img = np.zeros((96, 54, 3), np.uint8)
+    img[40:56, 20:34] = 255
+    path = tmp_path / "p.png"
+    Image.fromarray(img).save(path)
+    K = np.array([[60.0, 0, 26.5], [0, 60.0, 47.5], [0, 0, 1]])
+    f = Frame("p", "train", path, 54, 96, K, np.eye(4))
+    out, K2 = load_frame_image(f, short_side=27)
+    assert out.shape == (48, 27, 3)  # portrait stays portrait: short side is the width
+    assert np.allclose(K2, scale_intrinsics(K, (54, 96), (27, 48)))

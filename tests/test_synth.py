@@ -1,0 +1,106 @@
+"""The synthetic town: deterministic spec, real Blender render, camera conventions verified numerically."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from export.conventions import backproject_depth, project_points
+from mace_engine.data import load_capture
+from mace_engine.errors import MaceError
+from mace_engine.synth.generate import SynthConfig, generate
+from mace_engine.synth.presets import PRESETS
+from mace_engine.synth.spec import build_spec
+
+
+def test_spec_is_deterministic_and_seeded():
+    assert build_spec(PRESETS["tiny"], 3) == build_spec(PRESETS["tiny"], 3)
+    assert build_spec(PRESETS["default"], 0) != build_spec(PRESETS["default"], 1)
+
+
+def test_default_spec_is_a_large_town_walked_everywhere():
+    spec = build_spec(PRESETS["default"], 0)
+    assert min(spec["extent_m"]) >= 100
+    assert len({d["style"] for d in spec["districts"]}) >= 5
+    assert len(spec["buildings"]) > 100 and len(spec["lamps"]) > 20
+    train = [f for f in spec["frames"] if f["split"] == "train"]
+    test = [f for f in spec["frames"] if f["split"] == "test"]
+    assert 200 <= len(train) and 50 <= len(test) and (spec["width"], spec["height"]) == (320, 240)
+    # Every district has mapping cameras within 10 m of one of its blocks.
+    cams = np.array([np.array(f["c2w"])[:2, 3] for f in train])
+    for d in spec["districts"]:
+        near = False
+        for b in d["blocks"]:
+            x0, y0, x1, y1 = b["rect"]
+            dx = np.maximum(0, np.maximum(x0 - cams[:, 0], cams[:, 0] - x1))
+            dy = np.maximum(0, np.maximum(y0 - cams[:, 1], cams[:, 1] - y1))
+            near |= bool((np.hypot(dx, dy) < 10).any())
+        assert near, d["style"]
+    # Queries walk an offset path: none sits exactly on a mapping camera.
+    qs = np.array([np.array(f["c2w"])[:3, 3] for f in test])
+    d = np.linalg.norm(qs[:, None, :2] - cams[None], axis=2).min(axis=1)
+    assert d.min() > 0.5 and np.median(d) < 4.0
+
+
+def test_tiny_scene_renders_in_ace_layout(tiny_scene):
+    cap = load_capture(tiny_scene)
+    spec = json.loads((tiny_scene / "scene.json").read_text())
+    assert cap.format == "ace" and cap.unit == "m"
+    assert len(cap.split("train")) == PRESETS["tiny"].n_map and len(cap.split("test")) == PRESETS["tiny"].n_query
+    f = cap.split("train")[0]
+    img = np.asarray(Image.open(f.image_path))
+    assert img.shape == (120, 160, 3) and img.std() > 10  # a real picture, not a blank frame
+    assert f.depth_path is not None and np.load(f.depth_path).shape == (120, 160)
+    want = {fr["name"]: fr for fr in spec["frames"]}
+    for fr in cap.frames:
+        src = want[fr.name.split("/")[1].rsplit(".", 1)[0]]
+        assert np.allclose(fr.c2w_44, src["c2w"], atol=1e-9) and np.allclose(fr.K_33, src["K"])
+
+
+def test_camera_conventions_match_blender(tiny_scene):
+    """Blender's own projection of ray-cast hits equals ours (K, c2w in OpenCV conventions), and the
+    rendered depth back-projected with K and pose lands on the geometry Blender's ray cast hits."""
+    spec = json.loads((tiny_scene / "scene.json").read_text())
+    checks = json.loads((tiny_scene / "checks.json").read_text())
+    frames = {fr["name"]: fr for fr in spec["frames"]}
+    W, H = spec["width"], spec["height"]
+    n = 0
+    for ch in checks["frames"]:
+        fr = frames[ch["name"]]
+        K, c2w = np.array(fr["K"]), np.array(fr["c2w"])
+        depth = np.load(tiny_scene / fr["split"] / "depth" / f"{fr['name']}.npy")
+        pix = np.array([s["pixel"] for s in ch["samples"]])
+        hits = np.array([s["hit"] for s in ch["samples"]])
+        view = np.array([s["blender_view"] for s in ch["samples"]])
+        uv, z = project_points(K, c2w, hits)
+        assert np.abs(uv - pix).max() < 1e-3
+        # Blender's normalised view coordinates: x right from the left edge, y up from the bottom edge.
+        uv_blender = np.stack([view[:, 0] * W - 0.5, (1 - view[:, 1]) * H - 0.5], axis=1)
+        assert np.abs(uv_blender - uv).max() < 1e-3
+        assert np.abs(view[:, 2] - z).max() < 1e-4  # Blender's view z is our planar depth
+        d = depth[pix[:, 1].astype(int), pix[:, 0].astype(int)]
+        P = backproject_depth(K, c2w, pix, d)
+        err = np.linalg.norm(P - hits, axis=1) / z
+        assert np.median(err) < 1e-3 and np.mean(err < 1e-2) > 0.9
+        n += len(pix)
+    assert n >= 100
+
+
+def test_renderer_failure_keeps_previous_output(tmp_path, tiny_scene):
+    """An interrupted or failed render leaves the previous output intact and no temporary folder."""
+    out = tmp_path / "scene"
+    out.mkdir()
+    (out / "keep.txt").write_text("previous run")
+    with pytest.raises(MaceError, match="renderer"):
+        generate(SynthConfig(preset="tiny", out=out, python=sys.executable, blender="/bin/false"))
+    assert (out / "keep.txt").read_text() == "previous run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
+
+
+def test_cli_synth_reuses_complete_output(tiny_scene):
+    t = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "json", "synth", "--preset", "tiny",
+                        "-o", str(tiny_scene)], capture_output=True, text=True, timeout=120)
+    assert t.returncode == 0, t.stderr
+    assert "already rendered" in t.stderr and "train    32 frames" in t.stdout
