@@ -1,4 +1,4 @@
-"""``mace info PATH``: summarise a dataset folder."""
+"""``mace info PATH``: summarise a dataset folder or a ``.mace`` map."""
 from __future__ import annotations
 
 import argparse
@@ -12,9 +12,10 @@ from mace_engine.errors import MaceError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("info", help="summarise a dataset folder",
-                       description="Summarise a dataset: format, frames per split, image sizes, intrinsics, extent.")
-    p.add_argument("path", type=Path, help="dataset folder")
+    p = sub.add_parser("info", help="summarise a dataset folder or a .mace map",
+                       description="Summarise a dataset (format, frames per split, image sizes, intrinsics, "
+                                   "extent) or a map file (encoder, experts, resolution, training, size).")
+    p.add_argument("path", type=Path, help="dataset folder or .mace map")
     p.add_argument("--json", action="store_true",
                    help="print the loaded capture as JSON: format and frames (name, split, width, height, "
                         "K at the file's resolution, c2w camera-to-world in OpenCV axes)")
@@ -24,6 +25,8 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     path: Path = args.path
+    if path.is_file():
+        return _map_info(path, args.json)
     if not path.is_dir():
         raise MaceError(f"{path}: not a dataset folder" + ("" if path.exists() else " (it does not exist)"))
     capture = load_capture(path, read_options(args), fmt=args.data_format, require_splits=())
@@ -32,4 +35,38 @@ def run(args: argparse.Namespace) -> int:
                           "frames": [f.to_json() for f in capture.frames]}))
     else:
         print(format_summary(summarize(capture)))
+    return 0
+
+
+def map_summary(path: Path) -> dict:
+    from mace_engine.model.mapfile import load_map
+
+    m = load_map(path)
+    h = m.experts[0]
+    cams = m.scene.get("mapping_cameras", [])
+    centres = [c["c2w"] for c in cams]
+    import numpy as np
+
+    pos = np.array(centres)[:, :3, 3] if centres else np.zeros((1, 3))
+    return {"path": str(path), "file_mb": path.stat().st_size / 1e6, "encoder": m.encoder,
+            "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,
+            "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
+            "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None, "mapping_cameras": len(cams),
+            "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
+            "mapping_s": m.stats.get("mapping_s"), "config": m.config}
+
+
+def _map_info(path: Path, as_json: bool) -> int:
+    s = map_summary(path)
+    if as_json:
+        print(json.dumps(s))
+        return 0
+    ext = s["camera_extent"]
+    print(f"map      {s['path']} ({s['file_mb']:.1f} MB)\n"
+          f"encoder  {s['encoder']['spec']} ({s['encoder']['channels']}-d)\n"
+          f"experts  {s['experts']} x head width {s['head_width']}, {s['head_blocks']} block(s), "
+          f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {'yes' if s['gate'] else 'no'}\n"
+          f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
+          f"{s['unit']}; working short side {s['short_side']} px\n"
+          f"mapping  {s['mapping_s'] or 0:.0f} s")
     return 0

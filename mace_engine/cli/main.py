@@ -6,10 +6,10 @@ import logging
 import sys
 
 from mace_engine import __version__, progress
-from mace_engine.cli import demo, info, synth
+from mace_engine.cli import bench, demo, evaluate, info, localize, map, synth
 from mace_engine.errors import MaceError
 
-COMMANDS = (synth, info, demo)
+COMMANDS = (synth, info, map, localize, evaluate, bench, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

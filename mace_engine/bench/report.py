@@ -1,0 +1,27 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mace_engine.atomic import atomic_file
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    def fmt(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(data: dict, columns: list[str], json_path: Path | None, md_path: Path | None, title: str) -> str:
+    md = f"# {title}\n\n" + markdown_table(data["rows"], columns)
+    if data.get("notes"):
+        md += "\n" + "\n".join(f"- {n}" for n in data["notes"]) + "\n"
+    if json_path:
+        with atomic_file(json_path, "w") as f:
+            json.dump(data, f, indent=1)
+    if md_path:
+        with atomic_file(md_path, "w") as f:
+            f.write(md)
+    return md

@@ -1,0 +1,58 @@
+"""``mace eval scene.mace DATA``: localize a split and compare with ground truth."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from mace_engine.atomic import atomic_file
+from mace_engine.cli.common import add_read_options, read_options
+from mace_engine.data import load_capture
+from mace_engine.encoders import encoder_from_info
+from mace_engine.localize.evaluate import evaluate, write_pose_lines
+from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.pnp import PnPConfig
+from mace_engine.model.mapfile import load_map
+
+
+def add_pnp_options(p: argparse.ArgumentParser) -> None:
+    d = PnPConfig()
+    p.add_argument("--threshold", type=float, default=d.reproj_px, help="RANSAC inlier threshold in pixels")
+    p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer inliers: not localized")
+    p.add_argument("--encoder-path", default=None, help="another path to the map's encoder weights (ace:PATH)")
+
+
+def localizer_from_args(args: argparse.Namespace) -> Localizer:
+    m = load_map(args.map)
+    enc = encoder_from_info(m.encoder, args.encoder_path)
+    return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers))
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="localize a split of a capture and compare with its ground truth")
+    p.add_argument("map", type=Path)
+    p.add_argument("data", type=Path)
+    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--json", type=Path, default=None, help="write summary + per-frame results here")
+    p.add_argument("--poses", type=Path, default=None, help="write ACE-style pose lines here")
+    add_pnp_options(p)
+    add_read_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    loc = localizer_from_args(args)
+    capture = load_capture(args.data, read_options(args), fmt=args.data_format, require_splits=(args.split,))
+    result = evaluate(loc, capture, args.split)
+    s = result["summary"]
+    unit = "cm" if capture.unit == "m" else "cU (1/100 of the capture's unit)"
+    print(f"{s['n_frames']} frames: {s['pct_localized']:.1f}% localized, median {s['median_t_cm']:.1f} {unit} / "
+          f"{s['median_r_deg']:.2f} deg, 5cm/5deg {s['pct_5cm_5deg']:.1f}%, 10cm/5deg {s['pct_10cm_5deg']:.1f}%, "
+          f"25cm/2deg {s['pct_25cm_2deg']:.1f}%, latency median {s['latency_ms_median']:.0f} ms "
+          f"(p90 {s['latency_ms_p90']:.0f})")
+    if args.json:
+        with atomic_file(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    if args.poses:
+        write_pose_lines(result, args.poses)
+    return 0

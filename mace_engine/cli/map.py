@@ -1,0 +1,51 @@
+"""``mace map DATA -o scene.mace``: build a map from a capture's training split."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mace_engine.cli.common import add_read_options, read_options
+from mace_engine.data import load_capture
+from mace_engine.train.buffer import BufferConfig
+from mace_engine.train.mapping import MapConfig, build_map
+from mace_engine.train.trainer import TrainConfig
+
+DEFAULTS = MapConfig()
+
+
+def register(sub) -> None:
+    p = sub.add_parser("map", help="build a map (.mace) from a capture's training split",
+                       description="Train scene-coordinate expert(s) on a capture's training images and poses.")
+    p.add_argument("data", type=Path, help="dataset folder")
+    p.add_argument("-o", "--out", type=Path, required=True, help="map file to write (.mace)")
+    p.add_argument("--experts", type=int, default=1, help="number of experts (1 = ACE)")
+    p.add_argument("--encoder", default="xfeat", help="xfeat (default) or ace:PATH to ACE's encoder weights")
+    p.add_argument("--decoder-centres", type=int, default=DEFAULTS.decoder_centres,
+                   help=f"position-decoder centres (k-means of the cameras); 1 = ACE's mean (default {DEFAULTS.decoder_centres})")
+    p.add_argument("--iterations", type=int, default=DEFAULTS.train.iterations,
+                   help=f"training iterations (default {DEFAULTS.train.iterations})")
+    p.add_argument("--batch", type=int, default=DEFAULTS.train.batch, help="cells per iteration")
+    p.add_argument("--buffer", type=int, default=DEFAULTS.buffer.size, help="training buffer size in cells")
+    p.add_argument("--short-side", type=int, default=DEFAULTS.buffer.short_side, help="working resolution")
+    p.add_argument("--width", type=int, default=DEFAULTS.width, help="head width")
+    p.add_argument("--no-bf16", action="store_true", help="train in float32")
+    p.add_argument("--seed", type=int, default=0)
+    add_read_options(p)
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace) -> MapConfig:
+    return MapConfig(encoder=args.encoder, experts=args.experts, decoder_centres=args.decoder_centres,
+                     width=args.width, seed=args.seed,
+                     buffer=BufferConfig(size=args.buffer, short_side=args.short_side),
+                     train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16,
+                                       seed=args.seed))
+
+
+def run(args: argparse.Namespace) -> int:
+    capture = load_capture(args.data, read_options(args), fmt=args.data_format)
+    m = build_map(capture, config_from_args(args), args.out)
+    print(f"wrote {args.out}: {len(m.experts)} expert(s), {m.stats['mapping_s']:.0f} s "
+          f"(buffer {m.stats['buffer_s']:.0f} s, {m.stats['buffer_cells']} cells, {m.stats['buffer_mb']:.0f} MB; "
+          f"training {m.stats['train_s']:.0f} s)")
+    return 0

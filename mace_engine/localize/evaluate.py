@@ -1,0 +1,51 @@
+"""``mace eval``: localize a split of a capture and compare with its ground truth."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from export.conventions import invert_rigid, matrix_to_quat_wxyz
+from mace_engine.atomic import atomic_file
+from mace_engine.data import Capture
+from mace_engine.data.images import load_frame_image
+from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.metrics import DEFAULT_THRESHOLDS, pose_errors, summarize
+from mace_engine.progress import Progress
+
+log = logging.getLogger(__name__)
+
+
+def evaluate(localizer: Localizer, capture: Capture, split: str = "test", thresholds=DEFAULT_THRESHOLDS) -> dict:
+    frames = capture.split(split)
+    # Errors in cm when the capture is metric; otherwise in 1/100 of its unit (named the same).
+    rows = []
+    with Progress(f"localize {split}", len(frames)) as bar:
+        for i, f in enumerate(frames):
+            image, K = load_frame_image(f, localizer.map.short_side)
+            res = localizer.localize(image, K)
+            row = {"name": f.name, "localized": res.pnp.localized, "inliers": res.pnp.inliers,
+                   "inlier_ratio": res.pnp.inlier_ratio, "expert": res.expert, "timings_ms": res.timings_ms,
+                   "c2w": res.pnp.c2w_44.tolist() if res.pnp.localized else None,
+                   "t_err_cm": None, "r_err_deg": None, "reason": res.pnp.reason}
+            if res.pnp.localized:
+                t_err, r_err = pose_errors(f.c2w_44, res.pnp.c2w_44)
+                row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err
+            rows.append(row)
+            bar.update_to(i + 1)
+    return {"summary": summarize(rows, thresholds), "unit": capture.unit, "frames": rows}
+
+
+def write_pose_lines(result: dict, path: Path) -> None:
+    """ACE-style lines: ``name qw qx qy qz tx ty tz r_err_deg t_err_m inliers`` (world-to-camera)."""
+    with atomic_file(path, "w") as f:
+        for row in result["frames"]:
+            if row["localized"]:
+                w2c = invert_rigid(np.array(row["c2w"]))
+                q, t = matrix_to_quat_wxyz(w2c[:3, :3]), w2c[:3, 3]
+                r_err, t_err = row["r_err_deg"], row["t_err_cm"] / 100.0
+            else:
+                q, t, r_err, t_err = np.full(4, np.nan), np.full(3, np.nan), np.nan, np.nan
+            f.write(f"{row['name']} " + " ".join(f"{v:.9g}" for v in (*q, *t)) +
+                    f" {r_err:.6g} {t_err:.6g} {row['inliers']}\n")

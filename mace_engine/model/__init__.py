@@ -1,0 +1,1 @@
+"""Networks that are trained per scene: the expert head (and, later, the gate)."""

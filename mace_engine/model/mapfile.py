@@ -1,0 +1,68 @@
+"""The ``.mace`` map file: everything needed to localize, in one file that describes itself.
+
+A dict saved with ``torch.save`` holding only tensors, numbers, strings, lists and dicts, so it loads with
+``torch.load(weights_only=True)`` (never arbitrary pickles). Keys:
+``format`` ("mace-map"), ``version``, ``encoder`` (spec, channels, weights hash; the weights themselves
+are not stored), ``short_side`` (working resolution), ``experts`` (head state_dicts; the architecture
+is read back from them), ``gate`` (None until MACE), ``config`` (training settings), ``scene`` (unit,
+mapping cameras: name, K, size, camera-to-world in OpenCV axes, expert), ``stats`` (timings).
+Written atomically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from mace_engine.atomic import atomic_file
+from mace_engine.errors import MaceError
+from mace_engine.model.head import ExpertHead, head_from_state_dict
+
+FORMAT, VERSION = "mace-map", 1
+
+
+@dataclass
+class SceneMap:
+    encoder: dict
+    short_side: int
+    experts: list[ExpertHead]
+    config: dict = field(default_factory=dict)
+    scene: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+    gate: dict | None = None
+
+    def expert_bytes(self) -> int:
+        return sum(p.numel() * 2 for p in self.experts[0].parameters())  # stored in fp16
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "version": VERSION, "encoder": self.encoder, "short_side": self.short_side,
+                "experts": [{k: (v.half() if v.is_floating_point() and k != "centres" else v)
+                             for k, v in h.state_dict().items()} for h in self.experts],
+                "gate": self.gate, "config": self.config, "scene": self.scene, "stats": self.stats}
+
+
+def save_map(m: SceneMap, path: Path) -> None:
+    with atomic_file(Path(path)) as f:
+        torch.save(m.to_dict(), f)
+
+
+def load_map(path: Path) -> SceneMap:
+    path = Path(path)
+    if not path.is_file():
+        raise MaceError(f"{path}: map file not found")
+    try:
+        d = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, bad pickle, unsafe content: all a user-facing error
+        raise MaceError(f"{path}: not a readable map file (corrupt, truncated or not a .mace map: "
+                        f"{str(e).splitlines()[0][:120]})") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise MaceError(f"{path}: not a .mace map file (no format tag)")
+    if d.get("version", 0) > VERSION:
+        raise MaceError(f"{path}: map version {d['version']} is newer than this engine reads ({VERSION})")
+    try:
+        experts = [head_from_state_dict({k: v.float() for k, v in sd.items()}) for sd in d["experts"]]
+    except (KeyError, RuntimeError, ValueError) as e:
+        raise MaceError(f"{path}: expert weights do not describe a head ({e})") from None
+    return SceneMap(encoder=d["encoder"], short_side=int(d["short_side"]), experts=experts, config=d.get("config", {}),
+                    scene=d.get("scene", {}), stats=d.get("stats", {}), gate=d.get("gate"))

@@ -1,0 +1,1 @@
+"""Mapping: the training buffer (with ACE's augmentations), the reprojection loss, the trainer."""

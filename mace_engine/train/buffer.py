@@ -1,0 +1,113 @@
+"""The training buffer: encoder features of sampled cells of augmented mapping views, with their target
+pixel, and per view the world-to-camera pose and K (stored once per view, not per cell).
+
+Features are stored in fp16. A cell is kept only when its whole 8x8 block lies inside the source image
+after augmentation.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from export.conventions import invert_rigid
+from mace_engine.data import Frame
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders import Encoder, cell_centers
+from mace_engine.encoders.base import STRIDE
+from mace_engine.progress import Progress
+from mace_engine.train.augment import AugmentConfig, augment
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BufferConfig:
+    size: int = 2_000_000          # cells; ACE uses 8M (GPU). See the README for the trade-off.
+    short_side: int = 480
+    max_passes: int = 200          # cap on augmented passes over the mapping images
+    augment: AugmentConfig = AugmentConfig()
+    batch_views: int = 4
+
+
+@dataclass
+class TrainingBuffer:
+    feats_NC: torch.Tensor      # fp16
+    pixel_N2: torch.Tensor      # float32, target pixel (OpenCV convention) in the augmented view
+    view_N: torch.Tensor        # int64, index into the per-view tables
+    w2c_V34: torch.Tensor       # float32, world-to-camera of each augmented view
+    K_V33: torch.Tensor         # float32
+    frame_V: torch.Tensor       # int64, index of the source frame of each view
+
+    def __len__(self) -> int:
+        return self.feats_NC.shape[0]
+
+    def memory_bytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in
+                   (self.feats_NC, self.pixel_N2, self.view_N, self.w2c_V34, self.K_V33, self.frame_V))
+
+
+def load_images(frames: list[Frame], short_side: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(image_HW3, K_33, w2c_44) per frame at the working resolution."""
+    out = []
+    with Progress("load images", len(frames)) as bar:
+        for i, f in enumerate(frames):
+            image, K = load_frame_image(f, short_side)
+            out.append((image, K, invert_rigid(f.c2w_44)))
+            bar.update_to(i + 1)
+    return out
+
+
+def to_tensor(image_HW3: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(image_HW3).permute(2, 0, 1).float().div_(255.0)
+
+
+def valid_cells(mask_HW: np.ndarray) -> torch.Tensor:
+    """``(h, w)`` bool: the cell's whole 8x8 block is inside the image and the source."""
+    m = torch.from_numpy(mask_HW.astype(np.float32))[None, None]
+    H, W = mask_HW.shape
+    m = F.pad(m, (0, (-W) % STRIDE, 0, (-H) % STRIDE), value=0.0)
+    return (-F.max_pool2d(-m, STRIDE))[0, 0] > 0.5
+
+
+def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed: int = 0,
+                 images=None) -> TrainingBuffer:
+    rng = np.random.default_rng(seed)
+    images = images if images is not None else load_images(frames, cfg.short_side)
+    feats, pixels, views = [], [], []
+    w2cs, Ks, frame_ids = [], [], []
+    n = 0
+    passes = 0
+    with Progress("buffer", cfg.size) as bar:
+        while n < cfg.size and passes < cfg.max_passes:
+            passes += 1
+            for idx in rng.permutation(len(frames)):
+                image, K, w2c = images[idx]
+                v = augment(image, K, w2c, cfg.augment, rng)
+                f_CHW = encoder(to_tensor(v.image_HW3)[None])[0]
+                keep_hw = valid_cells(v.mask_HW)
+                h, w = keep_hw.shape
+                f_CHW = f_CHW[:, :h, :w]
+                px_hw2 = cell_centers(h, w)
+                sel = keep_hw.reshape(-1)
+                f_NC = f_CHW.reshape(f_CHW.shape[0], -1).T[sel]
+                take = min(len(f_NC), cfg.size - n)
+                perm = torch.randperm(len(f_NC))[:take]
+                feats.append(f_NC[perm].half())
+                pixels.append(px_hw2.reshape(-1, 2)[sel][perm])
+                views.append(torch.full((take,), len(w2cs), dtype=torch.int64))
+                w2cs.append(torch.from_numpy(v.w2c_44[:3, :4]).float())
+                Ks.append(torch.from_numpy(v.K_33).float())
+                frame_ids.append(int(idx))
+                n += take
+                bar.update_to(n)
+                if n >= cfg.size:
+                    break
+    buf = TrainingBuffer(torch.cat(feats), torch.cat(pixels), torch.cat(views), torch.stack(w2cs),
+                         torch.stack(Ks), torch.tensor(frame_ids, dtype=torch.int64))
+    log.info("training buffer: %d cells from %d augmented views (%d passes), %.1f MB",
+             len(buf), len(w2cs), passes, buf.memory_bytes() / 1e6)
+    return buf

@@ -1,0 +1,53 @@
+"""ACE's reprojection loss.
+
+For each cell: predicted world point -> camera frame (ground-truth world-to-camera) -> pixel (K). The
+L1 pixel error goes through a tanh soft clamp ``c * tanh(e / c)`` whose width ``c`` shrinks from
+``clamp_max_px`` to ``clamp_min_px`` on ACE's circular schedule. Cells whose prediction is behind or
+too close to the camera (z < ``depth_min``), too far (z > ``depth_max``) or off by more than
+``max_reproj_px`` are pulled (L1, in the camera frame) toward a proxy point ``proxy_depth`` along
+their pixel's ray instead. Distances are in the capture's unit.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    clamp_max_px: float = 50.0
+    clamp_min_px: float = 1.0
+    depth_min: float = 0.1
+    depth_max: float = 1000.0
+    max_reproj_px: float = 1000.0
+    proxy_depth: float = 10.0
+
+
+def soft_clamp_width(progress: float, cfg: LossConfig) -> float:
+    """ACE's circular schedule: slow at first, fast at the end; ``progress`` in [0, 1]."""
+    w = 1.0 - math.sqrt(max(0.0, 1.0 - min(1.0, progress) ** 2))
+    return cfg.clamp_min_px + (1.0 - w) * (cfg.clamp_max_px - cfg.clamp_min_px)
+
+
+def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
+                      K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
+    cam_N3 = torch.einsum("nij,nj->ni", w2c_N34[:, :, :3], pred_world_N3) + w2c_N34[:, :, 3]
+    z_N = cam_N3[:, 2]
+    proj_N3 = torch.einsum("nij,nj->ni", K_N33, cam_N3)
+    px_N2 = proj_N3[:, :2] / z_N.clamp(min=cfg.depth_min)[:, None]
+    err_N = (px_N2 - pixel_N2).abs().sum(dim=1)
+    valid_N = (z_N >= cfg.depth_min) & (z_N <= cfg.depth_max) & (err_N <= cfg.max_reproj_px)
+    loss_valid = (clamp_px * torch.tanh(err_N[valid_N] / clamp_px)).sum()
+    invalid_N = ~valid_N
+    if invalid_N.any():
+        ones = torch.ones_like(pixel_N2[invalid_N, :1])
+        rays_M3 = torch.linalg.solve(K_N33[invalid_N], torch.cat([pixel_N2[invalid_N], ones], dim=1))
+        target_M3 = cfg.proxy_depth * rays_M3
+        loss_invalid = (cam_N3[invalid_N] - target_M3).abs().sum()
+    else:
+        loss_invalid = cam_N3.new_zeros(())
+    return (loss_valid + loss_invalid) / pred_world_N3.shape[0], valid_N

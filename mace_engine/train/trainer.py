@@ -1,0 +1,77 @@
+"""Train one expert head on a buffer with ACE's recipe: AdamW, one-cycle LR, reprojection loss,
+bf16 autocast on CPU (see ``mace bench head-step`` for what it buys on this machine)."""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from mace_engine.model.head import ExpertHead
+from mace_engine.progress import Progress
+from mace_engine.train.buffer import TrainingBuffer
+from mace_engine.train.loss import LossConfig, reprojection_loss, soft_clamp_width
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    iterations: int = 6000
+    batch: int = 5120
+    lr_max: float = 5e-3
+    lr_start: float = 5e-4
+    bf16: bool = True
+    seed: int = 0
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+@dataclass
+class TrainLog:
+    seconds: float = 0.0
+    iterations: int = 0
+    history: list[dict] = field(default_factory=list)  # {"it", "loss", "valid", "clamp_px", "lr"}
+
+
+def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: torch.Tensor | None = None,
+               task: str = "train") -> TrainLog:
+    """Train ``head`` in place on buffer rows ``rows`` (default: all)."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rows = torch.arange(len(buf)) if rows is None else rows
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_start)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr_max, total_steps=cfg.iterations,
+                                                div_factor=cfg.lr_max / cfg.lr_start, pct_start=0.25,
+                                                cycle_momentum=False)
+    head.train()
+    out = TrainLog()
+    perm = rows[torch.randperm(len(rows), generator=gen)]
+    pos = 0
+    t0 = time.perf_counter()
+    with Progress(task, cfg.iterations) as bar:
+        for it in range(cfg.iterations):
+            if pos + cfg.batch > len(perm):
+                perm, pos = rows[torch.randperm(len(rows), generator=gen)], 0
+            idx = perm[pos:pos + cfg.batch]
+            pos += cfg.batch
+            view = buf.view_N[idx]
+            clamp = soft_clamp_width(it / cfg.iterations, cfg.loss)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                pred_N3 = head.points(buf.feats_NC[idx].float())
+            loss, valid = reprojection_loss(pred_N3.float(), buf.pixel_N2[idx], buf.w2c_V34[view], buf.K_V33[view],
+                                            clamp, cfg.loss)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            if it % 100 == 0 or it == cfg.iterations - 1:
+                out.history.append({"it": it, "loss": loss.item(), "valid": valid.float().mean().item(),
+                                    "clamp_px": clamp, "lr": sched.get_last_lr()[0]})
+                bar.update_to(it + 1)
+    bar.update_to(cfg.iterations)
+    head.eval()
+    out.seconds = time.perf_counter() - t0
+    out.iterations = cfg.iterations
+    log.info("%s: %d iterations in %.1f s, final loss %.2f, valid %.1f%%", task, cfg.iterations, out.seconds,
+             out.history[-1]["loss"], 100 * out.history[-1]["valid"])
+    return out

@@ -1,0 +1,205 @@
+"""Localization core parts: encoders (ACE file format), head files, augmentation, loss, PnP, metrics,
+map files. Real torch, real poselib."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from export.conventions import invert_rigid, quat_wxyz_to_matrix
+from mace_engine.encoders import cell_centers, make_encoder
+from mace_engine.encoders.ace import AceEncoderNet, rgb_to_ace_input
+from mace_engine.errors import MaceError
+from mace_engine.localize.metrics import pose_errors, rotation_error_deg, summarize
+from mace_engine.localize.pnp import PnPConfig, solve_pnp
+from mace_engine.model.head import ExpertHead, HeadConfig, head_from_state_dict
+from mace_engine.model.mapfile import SceneMap, load_map, save_map
+from mace_engine.train.augment import AugmentConfig, augment
+from mace_engine.train.buffer import valid_cells
+from mace_engine.train.loss import LossConfig, reprojection_loss, soft_clamp_width
+
+ACE_ENCODER_KEYS = [f"{n}.{p}" for n in ("conv1", "conv2", "conv3", "conv4", "res1_conv1", "res1_conv2", "res1_conv3",
+                                         "res2_conv1", "res2_conv2", "res2_conv3", "res2_skip") for p in ("weight", "bias")]
+
+
+def test_xfeat_encoder_stride_8_and_padding():
+    enc = make_encoder("xfeat")
+    assert enc.channels == 64 and len(enc.info.weights_sha256) == 64
+    img = torch.rand(1, 3, 100, 140)  # not a multiple of 32: padded, never resized
+    f = enc(img)
+    assert f.shape == (1, 64, 13, 18)
+    # An image already a multiple of 32 goes to the network untouched (padding only, never resizing).
+    img32 = torch.rand(1, 3, 96, 128)
+    assert torch.allclose(enc(img32), enc.net(img32)[0], atol=1e-6)
+
+
+def test_ace_encoder_file_loads_with_acе_keys(tmp_path):
+    torch.manual_seed(0)
+    net = AceEncoderNet()
+    state = net.state_dict()
+    assert sorted(state) == sorted(ACE_ENCODER_KEYS)
+    path = tmp_path / "ace_encoder_pretrained.pt"
+    torch.save(state, path)  # a bare state_dict, as ACE ships it
+    enc = make_encoder(f"ace:{path}")
+    assert enc.channels == 512
+    img = torch.rand(1, 3, 64, 80)
+    want = net(rgb_to_ace_input(img))
+    assert torch.allclose(enc(img), want, atol=1e-5) and want.shape == (1, 512, 8, 10)
+    # grayscale normalisation: mean 0.4, std 0.25
+    grey = torch.full((1, 3, 2, 2), 0.4)
+    assert torch.allclose(rgb_to_ace_input(grey), torch.zeros(1, 1, 2, 2), atol=1e-6)
+
+
+def test_ace_encoder_bad_files(tmp_path):
+    with pytest.raises(MaceError, match="not found"):
+        make_encoder(f"ace:{tmp_path / 'missing.pt'}")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(MaceError, match="bad.pt"):
+        make_encoder(f"ace:{bad}")
+    evil = tmp_path / "evil.pt"
+    torch.save({"x": object.__new__(SceneMap)}, evil)  # not weights-only content
+    with pytest.raises(MaceError, match="evil.pt"):
+        make_encoder(f"ace:{evil}")
+
+
+def test_ace_head_file_loads():
+    """An ACE head state_dict (res3_conv1..3, 0c0.., fc1..3, mean + scale buffers) loads and equals ACE's maths."""
+    torch.manual_seed(1)
+    mean = torch.tensor([1.0, 2.0, 3.0])
+    ours = ExpertHead(HeadConfig(512, 512, 1, 1), mean[None])
+    ace_state = {k: v for k, v in ours.state_dict().items() if k != "centres"}
+    ace_state["mean"] = mean.view(1, 3, 1, 1)
+    ace_state["max_scale"], ace_state["min_scale"] = torch.tensor([4.0]), torch.tensor([0.01])
+    head = head_from_state_dict(ace_state)
+    assert head.cfg == HeadConfig(512, 512, 1, 1)
+    x = torch.randn(3, 512)
+    out = head.points(x)
+    # ACE: sc[:3] / (softplus(sc[3], beta) + 1/max_scale) + mean, with identity skip (512 in)
+    assert torch.allclose(out, ours.points(x), atol=1e-6)
+
+
+def test_head_state_dict_describes_itself():
+    h = ExpertHead(HeadConfig(64, 128, 2, 7), torch.randn(7, 3))
+    h2 = head_from_state_dict(h.state_dict())
+    assert h2.cfg == HeadConfig(64, 128, 2, 7)
+    x = torch.randn(5, 64)
+    assert torch.allclose(h.points(x), h2.points(x))
+
+
+def test_decoder_output_is_a_convex_combination_plus_offset():
+    centres = torch.tensor([[0.0, 0, 0], [100.0, 0, 0]])
+    h = ExpertHead(HeadConfig(8, 16, 0, 2), centres)
+    with torch.no_grad():
+        for p in h.parameters():
+            p.zero_()
+        h.fc3.bias[4] = 20.0  # logit of the first centre >> second
+    out = h.points(torch.randn(4, 8))
+    assert torch.allclose(out, torch.zeros(4, 3), atol=1e-3)
+
+
+def test_augmentation_is_an_exact_camera_rotation():
+    rng = np.random.default_rng(0)
+    H, W = 120, 160
+    K = np.array([[150.0, 0, 77.0], [0, 140.0, 61.0], [0, 0, 1]])
+    w2c = np.eye(4)
+    X = np.array([0.3, -0.2, 4.0])
+    uv = (K @ X)[:2] / X[2]
+    img = np.zeros((H, W, 3), np.uint8)
+    img[int(round(uv[1])) - 1:int(round(uv[1])) + 2, int(round(uv[0])) - 1:int(round(uv[0])) + 2] = 255
+    cfg = AugmentConfig(brightness=0.0, contrast=0.0)
+    for _ in range(5):
+        v = augment(img, K, w2c, cfg, rng)
+        Xc = v.w2c_44[:3, :3] @ X + v.w2c_44[:3, 3]
+        uv2 = (v.K_33 @ Xc)[:2] / Xc[2]
+        ys, xs = np.nonzero(v.image_HW3[:, :, 0] > 60)
+        assert math.hypot(xs.mean() - uv2[0], ys.mean() - uv2[1]) < 1.0
+        assert v.mask_HW.shape == v.image_HW3.shape[:2]
+
+
+def test_valid_cells_need_the_whole_block_inside():
+    mask = np.ones((20, 20), bool)
+    mask[:, 13] = False
+    keep = valid_cells(mask)
+    assert keep.shape == (3, 3)
+    # column 1 holds a masked pixel; column 2 and row 2 are partial blocks (16..19 of 16..23)
+    assert keep[:2, 0].all() and not keep[:, 1].any() and not keep[:, 2].any() and not keep[2].any()
+
+
+def test_cell_centres_opencv_convention():
+    c = cell_centers(2, 3)
+    assert c[0, 0].tolist() == [3.5, 3.5] and c[1, 2].tolist() == [19.5, 11.5]
+
+
+def test_loss_schedule_and_proxy():
+    cfg = LossConfig()
+    assert soft_clamp_width(0.0, cfg) == pytest.approx(50.0) and soft_clamp_width(1.0, cfg) == pytest.approx(1.0)
+    assert soft_clamp_width(0.5, cfg) > 40  # the circular schedule stays wide for long
+    K = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])[None]
+    w2c = torch.eye(4)[:3][None]
+    px = torch.tensor([[50.0, 50.0]])
+    # A point behind the camera: invalid, pulled toward (0, 0, 10) in the camera frame.
+    pred = torch.tensor([[0.0, 0.0, -5.0]], requires_grad=True)
+    loss, valid = reprojection_loss(pred, px, w2c, K, 10.0, cfg)
+    assert not valid.any() and loss.item() == pytest.approx(15.0)
+    loss.backward()
+    assert pred.grad[0, 2] < 0  # gradient descent moves z up toward +10
+    # A point on the ray: valid, zero loss.
+    loss2, valid2 = reprojection_loss(torch.tensor([[0.0, 0.0, 3.0]]), px, w2c, K, 10.0, cfg)
+    assert valid2.all() and loss2.item() == pytest.approx(0.0)
+
+
+def test_pnp_recovers_pose_with_outliers():
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    R = quat_wxyz_to_matrix([0.9, 0.1, -0.3, 0.2])
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = R, [1.0, -2.0, 0.5]
+    pix = np.stack([rng.uniform(0, 320, 600), rng.uniform(0, 240, 600)], 1)
+    depth = rng.uniform(2, 30, 600)
+    from export.conventions import backproject_depth
+    X = backproject_depth(K, c2w, pix, depth)
+    X[:300] += rng.normal(0, 20, (300, 3))  # 50 % outliers
+    res = solve_pnp(pix, X, K, 320, 240)
+    assert res.localized and res.inliers >= 295
+    t_err, r_err = pose_errors(c2w, res.c2w_44)
+    assert t_err < 1e-3 and r_err < 1e-2  # a few random outliers fall inside the 10 px threshold
+
+
+def test_pnp_refuses_weak_evidence():
+    rng = np.random.default_rng(1)
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    res = solve_pnp(rng.uniform(0, 240, (400, 2)), rng.normal(0, 10, (400, 3)) + [0, 0, 20], K, 320, 240)
+    assert not res.localized and res.c2w_44 is None and "inliers" in res.reason
+
+
+def test_rotation_error_has_no_acos_noise_floor():
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    for deg in (1e-4, 0.01, 1.0, 179.0):
+        a = math.radians(deg)
+        q = np.r_[math.cos(a / 2), math.sin(a / 2) * axis]
+        assert rotation_error_deg(np.eye(3), quat_wxyz_to_matrix(q)) == pytest.approx(deg, rel=1e-6)
+    s = summarize([{"localized": True, "t_err_cm": 3.0, "r_err_deg": 0.5, "timings_ms": {"total": 10.0}},
+                   {"localized": False, "t_err_cm": None, "r_err_deg": None, "timings_ms": {"total": 20.0}}])
+    assert s["pct_localized"] == 50.0 and s["pct_5cm_5deg"] == 50.0 and s["median_t_cm"] == math.inf
+
+
+def test_map_file_round_trip_and_corruption(tmp_path):
+    h = ExpertHead(HeadConfig(64, 32, 1, 3), torch.randn(3, 3))
+    m = SceneMap(encoder={"spec": "xfeat", "channels": 64, "weights_sha256": "0" * 64}, short_side=240, experts=[h],
+                 scene={"unit": "m", "mapping_cameras": []})
+    path = tmp_path / "scene.mace"
+    save_map(m, path)
+    m2 = load_map(path)
+    x = torch.randn(4, 64)
+    assert torch.allclose(m2.experts[0].points(x), h.points(x), atol=0.05 * h.points(x).abs().max().item())
+    assert m2.short_side == 240 and m2.experts[0].cfg == h.cfg
+    cut = tmp_path / "cut.mace"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(MaceError, match="cut.mace: not a readable map file"):
+        load_map(cut)
+    other = tmp_path / "other.mace"
+    torch.save({"hello": 1}, other)
+    with pytest.raises(MaceError, match="not a .mace map"):
+        load_map(other)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mace", "other.mace", "scene.mace"]  # no temp files
