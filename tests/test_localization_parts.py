@@ -127,8 +127,9 @@ def test_valid_cells_need_the_whole_block_inside():
 
 
 def test_cell_centres_opencv_convention():
-    c = cell_centers(2, 3)
-    assert c[0, 0].tolist() == [3.5, 3.5] and c[1, 2].tolist() == [19.5, 11.5]
+    c = cell_centers(2, 3, 0.0)
+    assert c[0, 0].tolist() == [0.0, 0.0] and c[1, 2].tolist() == [16.0, 8.0]
+    assert cell_centers(1, 1, 4.0)[0, 0].tolist() == [4.0, 4.0]
 
 
 def test_loss_schedule_and_proxy():

@@ -38,6 +38,9 @@ def test_default_spec_is_a_large_town_walked_everywhere():
             dy = np.maximum(0, np.maximum(y0 - cams[:, 1], cams[:, 1] - y1))
             near |= bool((np.hypot(dx, dy) < 10).any())
         assert near, d["style"]
+    # Video-like mapping: consecutive frames of a pass are a few metres apart with the same heading offset.
+    half = cams[: len(cams) // 2]
+    assert np.median(np.linalg.norm(np.diff(half, axis=0), axis=1)) < 4.0
     # Queries walk an offset path: none sits exactly on a mapping camera.
     qs = np.array([np.array(f["c2w"])[:3, 3] for f in test])
     d = np.linalg.norm(qs[:, None, :2] - cams[None], axis=2).min(axis=1)
@@ -103,4 +106,4 @@ def test_cli_synth_reuses_complete_output(tiny_scene):
     t = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "json", "synth", "--preset", "tiny",
                         "-o", str(tiny_scene)], capture_output=True, text=True, timeout=120)
     assert t.returncode == 0, t.stderr
-    assert "already rendered" in t.stderr and "train    32 frames" in t.stdout
+    assert "already rendered" in t.stderr and f"train    {PRESETS['tiny'].n_map} frames" in t.stdout

@@ -56,6 +56,8 @@ def rgb_to_ace_input(image_B3HW: torch.Tensor) -> torch.Tensor:
 
 
 class AceEncoder(Encoder):
+    cell_offset_px = 4.0  # ACE's own choice (8 o + 4), kept so ACE-trained heads line up
+
     def __init__(self, path: str | Path):
         super().__init__()
         path = Path(path)

@@ -1,7 +1,8 @@
 """What every encoder provides: ``(B, 3, H, W)`` float RGB in [0, 1] -> ``(B, C, ceil(H/8), ceil(W/8))``.
 
-Cell (i, j) of the feature map covers pixels [8j, 8j + 8) x [8i, 8i + 8); its centre, the pixel a scene
-coordinate is regressed for, is (8j + 3.5, 8i + 3.5) in OpenCV's pixel convention.
+Cell (i, j) of the feature map stands for the pixel (8j + o, 8i + o) in OpenCV's pixel convention, the
+pixel a scene coordinate is regressed for; the offset ``o`` is the encoder's (``cell_offset_px``): where
+its receptive field is centred (XFeat: 0, as XFeat's own dense matcher places cells).
 """
 from __future__ import annotations
 
@@ -27,11 +28,11 @@ class EncoderInfo:
         return {"spec": self.spec, "channels": self.channels, "weights_sha256": self.weights_sha256}
 
 
-def cell_centers(h_cells: int, w_cells: int) -> torch.Tensor:
-    """Pixel centres (OpenCV convention) of a feature grid, ``(h_cells, w_cells, 2)`` as (u, v)."""
+def cell_centers(h_cells: int, w_cells: int, offset_px: float) -> torch.Tensor:
+    """Pixels (OpenCV convention) of a feature grid's cells, ``(h_cells, w_cells, 2)`` as (u, v)."""
     v, u = torch.meshgrid(torch.arange(h_cells, dtype=torch.float32), torch.arange(w_cells, dtype=torch.float32),
                           indexing="ij")
-    return torch.stack([u, v], dim=-1) * STRIDE + (STRIDE - 1) / 2
+    return torch.stack([u, v], dim=-1) * STRIDE + offset_px
 
 
 def pad_to_multiple(image_B3HW: torch.Tensor, multiple: int) -> torch.Tensor:
@@ -48,6 +49,7 @@ class Encoder(nn.Module):
 
     info: EncoderInfo
     pad_multiple: int = STRIDE
+    cell_offset_px: float = 0.0
 
     @property
     def channels(self) -> int:

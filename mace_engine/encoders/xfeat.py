@@ -20,6 +20,7 @@ def _weights_path():
 
 class XFeatEncoder(Encoder):
     pad_multiple = 32
+    cell_offset_px = 0.0  # stride-2 3x3 convolutions with padding 1 centre cell o on pixel 8 o
 
     def __init__(self):
         super().__init__()

@@ -39,7 +39,7 @@ class Localizer:
             pts_N3 = self.map.experts[expert].points(feats.reshape(C, -1).T).float()
         t2 = time.perf_counter()
         H, W = image_HW3.shape[:2]
-        pix_N2 = cell_centers(h, w).reshape(-1, 2).numpy()
+        pix_N2 = cell_centers(h, w, self.encoder.cell_offset_px).reshape(-1, 2).numpy()
         res = solve_pnp(pix_N2, pts_N3.numpy(), K_33, W, H, self.pnp)
         t3 = time.perf_counter()
         return LocalizeResult(res, expert, {"encoder": 1e3 * (t1 - t0), "head": 1e3 * (t2 - t1),

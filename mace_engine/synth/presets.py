@@ -35,8 +35,8 @@ class Preset:
 
 PRESETS = {
     # Tests: two districts, a short loop, small frames (well under a minute to render on 2 cores).
-    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=32, n_query=8, width=160, height=120, samples=8),
-    # The demo scene: a 176 m x 120 m town in six districts.
-    "default": Preset("default", blocks=(6, 4), districts=(3, 2), n_map=300, n_query=100,
+    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=48, n_query=12, width=160, height=120, samples=8),
+    # The demo scene: a 148 m x 92 m town in six districts (204 m x 148 m with its outskirts).
+    "default": Preset("default", blocks=(5, 3), districts=(3, 2), n_map=400, n_query=100,
                       width=320, height=240, samples=16),
 }

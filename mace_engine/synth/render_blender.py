@@ -98,19 +98,23 @@ def make_material(m):
         ramp.color_ramp.elements[0].color, ramp.color_ramp.elements[1].color = b, a
         nt.links.new(tex.outputs["Fac"], ramp.inputs["Fac"])
         color_out = ramp.outputs["Color"]
-    # Large-scale grime so repeated façades still differ locally.
-    grime = _node(nt, "ShaderNodeTexNoise", Scale=0.6, Detail=8.0)
-    nt.links.new(coord.outputs["Object"], grime.inputs["Vector"])
-    mix = nt.nodes.new("ShaderNodeMix")
-    mix.data_type = "RGBA"
-    mix.blend_type = "MULTIPLY"
-    mix.inputs["Factor"].default_value = m["grime"]
-    # ShaderNodeMix has float, vector and colour sockets of the same names: pick the colour ones.
-    rgba_in = [s for s in mix.inputs if s.type == "RGBA"]
-    rgba_out = [s for s in mix.outputs if s.type == "RGBA"][0]
-    nt.links.new(color_out, rgba_in[0])
-    nt.links.new(grime.outputs["Color"], rgba_in[1])
-    nt.links.new(rgba_out, bsdf.inputs["Base Color"])
+    # Grime at two scales (about 3 m and 0.3 m), 4-D noise seeded per material, so no two surfaces
+    # share a pattern even where their object coordinates coincide.
+    for scale, factor in ((0.35, m["grime"]), (3.0, 0.5 * m["grime"])):
+        grime = _node(nt, "ShaderNodeTexNoise", Scale=scale, Detail=6.0)
+        grime.noise_dimensions = "4D"
+        grime.inputs["W"].default_value = m.get("seed", 0.0) + scale
+        nt.links.new(coord.outputs["Object"], grime.inputs["Vector"])
+        mix = nt.nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        mix.blend_type = "OVERLAY"
+        mix.inputs["Factor"].default_value = factor
+        # ShaderNodeMix has float, vector and colour sockets of the same names: pick the colour ones.
+        rgba_in = [s for s in mix.inputs if s.type == "RGBA"]
+        nt.links.new(color_out, rgba_in[0])
+        nt.links.new(grime.outputs["Color"], rgba_in[1])
+        color_out = [s for s in mix.outputs if s.type == "RGBA"][0]
+    nt.links.new(color_out, bsdf.inputs["Base Color"])
     return mat
 
 
@@ -187,6 +191,8 @@ def build_scene(spec):
                        mats[d["ground_material"]], ((x0 + x1) / 2, (y0 + y1) / 2, 0.075))
     for i, b in enumerate(spec["buildings"]):
         add_object(f"building_{i}", box_mesh(f"b{i}", b["size"]), mats[b["material"]], b["center"], b["yaw"])
+    for i, sgn in enumerate(spec.get("signs", [])):
+        add_object(f"sign_{i}", box_mesh(f"s{i}", sgn["size"]), mats[sgn["material"]], sgn["center"])
     bark = make_material({"name": "bark", "pattern": "noise", "color_a": [0.3, 0.2, 0.1], "color_b": [0.15, 0.1, 0.05],
                           "cell": [1, 1], "gap": 0, "grime": 0.1, "scale": 4})
     leaves = make_material({"name": "leaves", "pattern": "cobbles", "color_a": [0.15, 0.45, 0.1],

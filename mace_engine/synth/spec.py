@@ -12,7 +12,7 @@ import numpy as np
 
 from mace_engine.synth.presets import Preset
 
-SPEC_VERSION = 1
+SPEC_VERSION = 3
 EYE_HEIGHT_M = 1.7
 STYLES = ("oldtown", "downtown", "industrial", "residential", "park", "harbour")
 
@@ -50,8 +50,8 @@ def _facade_material(rng: np.random.Generator, style: str, index: int) -> dict:
     return {"name": f"{style}_{index}", "pattern": str(pattern), "color_a": _color(rng, base),
             "color_b": _color(rng, (0.08, 0.10, 0.14) if pattern == "windows" else np.array(base) * 0.5),
             "cell": [float(rng.uniform(1.5, 3.5)), float(rng.uniform(2.8, 3.6))],
-            "gap": float(rng.uniform(0.25, 0.45)), "grime": float(rng.uniform(0.1, 0.4)),
-            "scale": float(rng.uniform(0.5, 2.0))}
+            "gap": float(rng.uniform(0.25, 0.45)), "grime": float(rng.uniform(0.35, 0.6)),
+            "scale": float(rng.uniform(0.5, 2.0)), "seed": float(rng.uniform(0, 1000))}
 
 
 def _lots(rng: np.random.Generator, style: str, x0: float, y0: float, size: float) -> list[dict]:
@@ -72,6 +72,42 @@ def _lots(rng: np.random.Generator, style: str, x0: float, y0: float, size: floa
             if style == "harbour":  # stacked containers
                 h = 2.6 * int(rng.integers(1, 4))
             out.append({"center": [cx, cy, h / 2], "size": [sx, sy, h], "yaw": float(rng.normal(0, 0.03))})
+    return out
+
+
+N_SIGN_MATERIALS = 16
+
+
+def _sign_materials(rng: np.random.Generator) -> list[dict]:
+    """Saturated, high-contrast posters and shop signs: unique landmarks that break the repetition."""
+    out = []
+    for k in range(N_SIGN_MATERIALS):
+        a, b = rng.uniform(0.05, 1.0, 3), rng.uniform(0.0, 0.4, 3)
+        out.append({"name": f"sign_{k}", "pattern": str(rng.choice(["checker", "stripes", "cobbles", "noise"])),
+                    "color_a": a.tolist(), "color_b": b.tolist(), "cell": [float(rng.uniform(0.15, 0.5))] * 2,
+                    "gap": 0.1, "grime": 0.2, "scale": float(rng.uniform(2.0, 6.0)), "seed": float(rng.uniform(0, 1000))})
+    return out
+
+
+def _signs(rng: np.random.Generator, b: dict) -> list[dict]:
+    """2-5 thin boards on the façades of building ``b`` (axis-aligned boxes; yaw ignored, it is tiny)."""
+    cx, cy, _ = b["center"]
+    sx, sy, sz = b["size"]
+    out = []
+    for _ in range(int(rng.integers(2, 6))):
+        face = int(rng.integers(4))
+        w, h = float(rng.uniform(0.8, 3.0)), float(rng.uniform(0.5, 2.0))
+        z = float(rng.uniform(0.8, max(1.0, min(sz - h, 5.0))))
+        t = float(rng.uniform(-0.5, 0.5))
+        if face < 2:  # faces normal to x
+            x = cx + (sx / 2 + 0.04) * (1 if face == 0 else -1)
+            y = cy + t * max(0.0, sy - w)
+            center, size = [x, y, z + h / 2], [0.08, w, h]
+        else:
+            x = cx + t * max(0.0, sx - w)
+            y = cy + (sy / 2 + 0.04) * (1 if face == 2 else -1)
+            center, size = [x, y, z + h / 2], [w, 0.08, h]
+        out.append({"center": center, "size": size, "material": f"sign_{int(rng.integers(N_SIGN_MATERIALS))}"})
     return out
 
 
@@ -135,25 +171,28 @@ def intrinsics(preset: Preset) -> np.ndarray:
 
 
 def _trajectory(rng: np.random.Generator, preset: Preset, n: int, split: str) -> list[dict]:
-    """Walk the street serpentine; the camera sweeps its heading left and right to see both façades.
-    Queries walk a path offset 1.2 m to the side, at another height, sweep phase and pitch."""
+    """Walk the street serpentine twice, like a car with two side cameras: once looking 35 degrees to
+    the left of the direction of travel, once 35 degrees to the right, so consecutive frames overlap
+    (ACE learns depth from that overlap). Queries walk 1.2 m to the side, lower, at positions between
+    the mapping ones, looking 45 degrees to either side."""
     poly = _serpentine(preset)
     is_query = split == "test"
-    pos, tan, s = _sample_polyline(poly, n, 0.5 if is_query else 0.0)
-    normal = np.stack([tan[:, 1], -tan[:, 0]], axis=1)  # right of the direction of travel
-    if is_query:
-        pos = pos + 1.2 * normal
     K = intrinsics(preset)
     frames = []
-    for i in range(n):
-        heading = math.atan2(tan[i, 1], tan[i, 0])
-        sweep = math.radians(50) * math.sin(2 * math.pi * s[i] / 14.0 + (1.0 if is_query else 0.0))
-        yaw = heading + sweep + rng.normal(0, 0.05)
-        pitch = math.radians(8 if is_query else 5) + rng.normal(0, 0.03)
-        height = (1.5 if is_query else EYE_HEIGHT_M) + rng.normal(0, 0.08)
-        c2w = look_c2w(np.array([pos[i, 0], pos[i, 1], height]), yaw, pitch)
-        frames.append({"name": f"{'query' if is_query else 'map'}_{i:04d}", "split": split,
-                       "c2w": c2w.tolist(), "K": K.tolist()})
+    per_pass = [n - n // 2, n // 2]
+    for side, count in zip((+1, -1), per_pass):
+        pos, tan, _ = _sample_polyline(poly, count, 0.5 if is_query else 0.0)
+        normal = np.stack([tan[:, 1], -tan[:, 0]], axis=1)  # right of the direction of travel
+        if is_query:
+            pos = pos + 1.2 * normal
+        for i in range(count):
+            heading = math.atan2(tan[i, 1], tan[i, 0])
+            yaw = heading + side * math.radians(45 if is_query else 35) + rng.normal(0, 0.03)
+            pitch = math.radians(8 if is_query else 5) + rng.normal(0, 0.02)
+            height = (1.5 if is_query else EYE_HEIGHT_M) + rng.normal(0, 0.05)
+            c2w = look_c2w(np.array([pos[i, 0], pos[i, 1], height]), yaw, pitch)
+            frames.append({"name": f"{'query' if is_query else 'map'}_{len(frames):04d}", "split": split,
+                           "c2w": c2w.tolist(), "K": K.tolist()})
     return frames
 
 
@@ -169,12 +208,13 @@ def build_spec(preset: Preset, seed: int) -> dict:
     def district_of(i: int, j: int) -> int:  # outskirts blocks (-1 or bx/by) join the nearest district
         i, j = min(max(i, 0), bx - 1), min(max(j, 0), by - 1)
         return (i * dx // bx) + dx * (j * dy // by)
-    districts, materials, buildings, trees = [], [], [], []
+    districts, materials, buildings, trees, signs = [], [], [], [], []
     for d in range(dx * dy):
         style = styles[d % len(styles)]
         pattern, a, b = GROUND[style]
         materials.append({"name": f"ground_{d}", "pattern": pattern, "color_a": list(a), "color_b": list(b),
-                          "cell": [0.6, 0.6], "gap": 0.05, "grime": 0.3, "scale": 1.0})
+                          "cell": [0.6, 0.6], "gap": 0.05, "grime": 0.4, "scale": 1.0,
+                          "seed": float(rng.uniform(0, 1000))})
         districts.append({"index": d, "style": style, "ground_material": f"ground_{d}"})
     # A ring of outskirts blocks around the walked streets, so no camera looks out at empty land.
     for i in range(-1, bx + 1):
@@ -192,6 +232,8 @@ def build_spec(preset: Preset, seed: int) -> dict:
                 mat = _facade_material(rng, style, len(materials))
                 materials.append(mat)
                 buildings.append({**b, "material": mat["name"], "district": d})
+                signs += _signs(rng, b)
+    materials += _sign_materials(rng)
     xs, ys = _street_lines(preset)
     # Identical street lamps everywhere: repeated structure, as in real towns.
     lamps = [[float(x), float(y)] for y in ys for x in np.arange(xs[0] + 7, xs[-1], 14.0)]
@@ -200,7 +242,7 @@ def build_spec(preset: Preset, seed: int) -> dict:
     return {
         "version": SPEC_VERSION, "preset": preset.name, "seed": seed, "unit": "m", "up": "+z",
         "extent_m": [W + 2 * preset.pitch_m, H + 2 * preset.pitch_m], "width": preset.width, "height": preset.height, "samples": preset.samples,
-        "districts": districts, "materials": materials, "buildings": buildings, "trees": trees,
+        "districts": districts, "materials": materials, "buildings": buildings, "signs": signs, "trees": trees,
         "lamps": lamps, "streets": {"x": xs.tolist(), "y": ys.tolist(), "width": preset.street_m},
         "sun_direction": (sun / np.linalg.norm(sun)).tolist(),
         "frames": _trajectory(rng, preset, preset.n_map, "train") + _trajectory(rng, preset, preset.n_query, "test"),

@@ -91,7 +91,7 @@ def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed:
                 keep_hw = valid_cells(v.mask_HW)
                 h, w = keep_hw.shape
                 f_CHW = f_CHW[:, :h, :w]
-                px_hw2 = cell_centers(h, w)
+                px_hw2 = cell_centers(h, w, encoder.cell_offset_px)
                 sel = keep_hw.reshape(-1)
                 f_NC = f_CHW.reshape(f_CHW.shape[0], -1).T[sel]
                 take = min(len(f_NC), cfg.size - n)
