@@ -24,3 +24,17 @@ def tiny_scene(tmp_path_factory) -> Path:
 
     out = default_out("tiny", 0) if os.environ.get("MACE_CACHE") else tmp_path_factory.mktemp("synth") / "tiny"
     return generate(SynthConfig(preset="tiny", seed=0, out=out))
+
+
+@pytest.fixture(scope="session")
+def tiny_map(tiny_scene, tmp_path_factory) -> Path:
+    """A small real map of the tiny scene, trained once per session through the CLI."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("maps") / "tiny.mace"
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "map", str(tiny_scene), "-o", str(out),
+                        "--iterations", "400", "--buffer", "150000", "--short-side", "120"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out

@@ -172,6 +172,15 @@ def test_pnp_refuses_weak_evidence():
     K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
     res = solve_pnp(rng.uniform(0, 240, (400, 2)), rng.normal(0, 10, (400, 3)) + [0, 0, 20], K, 320, 240)
     assert not res.localized and res.c2w_44 is None and "inliers" in res.reason
+    # Enough inliers in absolute terms but a small share of the cells is weak evidence too.
+    K2 = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    pix = np.stack([rng.uniform(0, 320, 1000), rng.uniform(0, 240, 1000)], 1)
+    from export.conventions import backproject_depth
+    X = backproject_depth(K2, np.eye(4), pix, rng.uniform(2, 30, 1000))
+    X[200:] += rng.normal(0, 20, (800, 3))  # 20 % inliers
+    weak = solve_pnp(pix, X, K2, 320, 240)
+    assert weak.inliers >= 150 and not weak.localized
+    assert solve_pnp(pix, X, K2, 320, 240, PnPConfig(min_inlier_ratio=0.1)).localized
 
 
 def test_rotation_error_has_no_acos_noise_floor():

@@ -15,6 +15,15 @@ def register(sub) -> None:
     h.add_argument("--reps", type=int, default=10)
     _outputs(h)
     h.set_defaults(func=run_head_step)
+    c = bsub.add_parser("core", help="one expert with/without the position decoder vs a structure-based baseline")
+    c.add_argument("data", type=Path, nargs="+", help="dataset folders")
+    c.add_argument("--iterations", type=int, default=None)
+    c.add_argument("--buffer", type=int, default=None)
+    c.add_argument("--short-side", type=int, default=None)
+    c.add_argument("--centres", default="50,1", help="decoder centre counts to compare (default 50,1)")
+    c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
+    _outputs(c)
+    c.set_defaults(func=run_core)
 
 
 def _outputs(p: argparse.ArgumentParser) -> None:
@@ -28,4 +37,23 @@ def run_head_step(args: argparse.Namespace) -> int:
     data = bench(batch=args.batch, reps=args.reps)
     print(write_report(data, ["form", "precision", "ms_per_step", "cells_per_s", "speedup_vs_matmul_fp32"],
                        args.json, args.markdown, f"Head training step, batch {data['batch']}"))
+    return 0
+
+
+def run_core(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from mace_engine.bench.core import COLUMNS, run_core as bench
+    from mace_engine.train.mapping import MapConfig
+
+    cfg = MapConfig()
+    if args.iterations:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=args.iterations))
+    if args.buffer or args.short_side:
+        cfg = dataclasses.replace(cfg, buffer=dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
+                                                                  short_side=args.short_side or cfg.buffer.short_side))
+    data = bench(args.data, cfg, tuple(int(c) for c in args.centres.split(",")), not args.no_structure)
+    print(write_report(data, COLUMNS, args.json, args.markdown,
+                       f"Localization core: {data['iterations']} iterations, buffer {data['buffer']}, "
+                       f"short side {data['short_side']}"))
     return 0

@@ -19,13 +19,16 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
     d = PnPConfig()
     p.add_argument("--threshold", type=float, default=d.reproj_px, help="RANSAC inlier threshold in pixels")
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer inliers: not localized")
+    p.add_argument("--min-inlier-ratio", type=float, default=d.min_inlier_ratio,
+                   help="smaller share of cells as inliers: not localized")
     p.add_argument("--encoder-path", default=None, help="another path to the map's encoder weights (ace:PATH)")
 
 
 def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
-    return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers))
+    return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers,
+                                          min_inlier_ratio=args.min_inlier_ratio))
 
 
 def register(sub) -> None:

@@ -14,8 +14,10 @@ class PnPConfig:
     reproj_px: float = 10.0       # inlier threshold at working resolution
     max_iterations: int = 10000
     min_iterations: int = 100
-    min_inliers: int = 50         # fewer: "not localized"
-    min_inlier_ratio: float = 0.0
+    # Weak evidence is "not localized", never a made-up pose: fewer than ``min_inliers`` inliers or under
+    # ``min_inlier_ratio`` of the cells (genuine frames measured 40-75 %; a blank image 20 %).
+    min_inliers: int = 50
+    min_inlier_ratio: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -44,5 +46,6 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     ratio = inliers / max(1, n)
     w2c = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
     if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio or not np.isfinite(w2c).all():
-        return PnPResult(False, None, inliers, ratio, f"{inliers} inliers (< {cfg.min_inliers})")
+        return PnPResult(False, None, inliers, ratio, f"{inliers} inliers ({100 * ratio:.0f}% of {n} cells; needs "
+                                                      f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)")
     return PnPResult(True, invert_rigid(w2c), inliers, ratio)

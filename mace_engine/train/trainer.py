@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainConfig:
-    iterations: int = 6000
+    iterations: int = 4000
     batch: int = 5120
     lr_max: float = 5e-3
     lr_start: float = 5e-4

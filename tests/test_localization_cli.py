@@ -1,0 +1,73 @@
+"""Map -> info -> eval -> localize through the CLI on the tiny synthetic scene (real training)."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+EVAL_SUMMARY_KEYS = {"n_frames", "pct_localized", "median_t_cm", "median_r_deg", "pct_5cm_5deg", "pct_10cm_5deg",
+                     "pct_25cm_2deg", "latency_ms_median", "latency_ms_p90"}
+EVAL_FRAME_KEYS = {"name", "localized", "t_err_cm", "r_err_deg", "inliers", "expert", "c2w"}
+
+
+def mace(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_info_on_a_map(tiny_map):
+    r = mace("info", str(tiny_map))
+    assert r.returncode == 0, r.stderr
+    assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 512" in r.stdout
+    s = json.loads(mace("info", str(tiny_map), "--json").stdout)
+    assert s["experts"] == 1 and s["decoder_centres"] == 50 and s["short_side"] == 120
+    assert 1.0 < s["file_mb"] < 10.0
+
+
+def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):
+    out, poses = tmp_path / "eval.json", tmp_path / "poses.txt"
+    r = mace("eval", str(tiny_map), str(tiny_scene), "--split", "train", "--json", str(out), "--poses", str(poses))
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert set(data["summary"]) >= EVAL_SUMMARY_KEYS
+    assert all(set(f) >= EVAL_FRAME_KEYS for f in data["frames"])
+    s = data["summary"]
+    # A short training run localizes the mapping frames; accuracy is the benchmark's business.
+    assert s["pct_localized"] >= 80.0
+    lines = poses.read_text().splitlines()
+    assert len(lines) == s["n_frames"] and len(lines[0].split()) == 11
+    ok = [f for f in data["frames"] if f["localized"]]
+    assert all(f["t_err_cm"] is not None and f["inliers"] >= 50 for f in ok)
+
+
+def test_localize_photos_and_blank_image(tiny_map, tiny_scene, tmp_path):
+    spec = json.loads((tiny_scene / "scene.json").read_text())
+    f = spec["frames"][0]["K"][0][0]
+    photo = tiny_scene / "train" / "rgb" / "map_0000.png"
+    blank = tmp_path / "blank.png"
+    Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(blank)
+    out = tmp_path / "poses.json"
+    r = mace("localize", str(tiny_map), str(photo), str(blank), "--focal", str(f), "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = {row["name"]: row for row in json.loads(out.read_text())["frames"]}
+    assert rows["blank.png"]["status"] == "not localized" and rows["blank.png"]["c2w"] is None
+    assert rows["map_0000.png"]["status"] == "localized"
+    assert np.array(rows["map_0000.png"]["c2w"]).shape == (4, 4)
+
+
+def test_progress_json_lines(tiny_map, tiny_scene, tmp_path):
+    photo = tiny_scene / "test" / "rgb" / "query_0000.png"
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "json", "localize", str(tiny_map), str(photo),
+                        "--focal", "114.3", "-o", str(tmp_path / "p.json")], capture_output=True, text=True, timeout=300)
+    events = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    assert {"progress", "result"} <= {e["event"] for e in events}
+    assert events[-1]["event"] == "progress" and events[-1]["done"] == events[-1]["total"] == 1
+
+
+def test_bad_map_file_fails_cleanly(tmp_path, tiny_scene):
+    bad = tmp_path / "bad.mace"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    r = mace("eval", str(bad), str(tiny_scene))
+    assert r.returncode == 2 and "bad.mace: not a readable map file" in r.stderr
