@@ -77,26 +77,16 @@ def make_material(m):
         tex.inputs["Color1"].default_value, tex.inputs["Color2"].default_value = a, b
         nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
         color_out = tex.outputs["Color"]
-    elif pattern == "cobbles":
-        tex = _node(nt, "ShaderNodeTexVoronoi", Scale=2.5 * m["scale"])
+    else:  # a scalar texture through a two-colour ramp
+        kind, output, inputs = {
+            "cobbles": ("ShaderNodeTexVoronoi", "Distance", {"Scale": 2.5 * m["scale"]}),
+            "stripes": ("ShaderNodeTexWave", "Fac", {"Scale": 0.6 * m["scale"], "Distortion": 0.0}),
+        }.get(pattern, ("ShaderNodeTexNoise", "Fac", {"Scale": 0.8 * m["scale"], "Detail": 6.0}))
+        tex = _node(nt, kind, **inputs)
         nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
         ramp = nt.nodes.new("ShaderNodeValToRGB")
         ramp.color_ramp.elements[0].color, ramp.color_ramp.elements[1].color = b, a
-        nt.links.new(tex.outputs["Distance"], ramp.inputs["Fac"])
-        color_out = ramp.outputs["Color"]
-    elif pattern == "stripes":
-        tex = _node(nt, "ShaderNodeTexWave", Scale=0.6 * m["scale"], Distortion=0.0)
-        nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color, ramp.color_ramp.elements[1].color = b, a
-        nt.links.new(tex.outputs["Fac"], ramp.inputs["Fac"])
-        color_out = ramp.outputs["Color"]
-    else:  # noise
-        tex = _node(nt, "ShaderNodeTexNoise", Scale=0.8 * m["scale"], Detail=6.0)
-        nt.links.new(coord.outputs["Object"], tex.inputs["Vector"])
-        ramp = nt.nodes.new("ShaderNodeValToRGB")
-        ramp.color_ramp.elements[0].color, ramp.color_ramp.elements[1].color = b, a
-        nt.links.new(tex.outputs["Fac"], ramp.inputs["Fac"])
+        nt.links.new(tex.outputs[output], ramp.inputs["Fac"])
         color_out = ramp.outputs["Color"]
     # Grime at two scales (about 3 m and 0.3 m), 4-D noise seeded per material, so no two surfaces
     # share a pattern even where their object coordinates coincide.
