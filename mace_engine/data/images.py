@@ -35,7 +35,7 @@ def read_rgb(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             im.load()  # raises on truncated files (PIL refuses partial decodes by default)
-            arr = np.asarray(im)
+            arr = np.array(im)  # a writable copy (torch.from_numpy warns on read-only arrays)
             mode = im.mode
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise DatasetError(path, f"unreadable or truncated image ({e})") from None
