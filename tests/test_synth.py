@@ -107,3 +107,22 @@ def test_cli_synth_reuses_complete_output(tiny_scene):
                         "-o", str(tiny_scene)], capture_output=True, text=True, timeout=120)
     assert t.returncode == 0, t.stderr
     assert "already rendered" in t.stderr and f"train    {PRESETS['tiny'].n_map} frames" in t.stdout
+
+
+def test_terminated_render_leaves_no_temporary_folder(tmp_path):
+    """SIGTERM mid-render (a Cancel button, a timeout): no partial output, no temp folder, renderer gone."""
+    import signal
+    import time
+
+    out = tmp_path / "scene"
+    p = subprocess.Popen([sys.executable, "-m", "mace_engine", "--progress", "json", "synth", "--preset", "tiny",
+                          "-o", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:  # wait until the renderer is actually rendering frames
+        if '"done": 2' in line:
+            break
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(timeout=60) == 130
+    time.sleep(1)
+    assert list(tmp_path.iterdir()) == []
+    ps = subprocess.run(["pgrep", "-f", f"render_blender.py -- .*{tmp_path.name}"], capture_output=True, text=True)
+    assert ps.stdout.strip() == ""

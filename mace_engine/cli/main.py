@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 
 from mace_engine import __version__, progress
@@ -29,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     progress.set_mode(args.progress)
+    # A terminated job (the Blender add-on's Cancel, a CI timeout) unwinds like Ctrl-C, so temporary
+    # outputs are removed and child processes killed; the previous outputs stay as they were.
+    signal.signal(signal.SIGTERM, lambda signum, frame: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
         return args.func(args)
     except MaceError as e:
