@@ -160,3 +160,11 @@ def test_undistort_moves_a_point_to_its_pinhole_pixel():
     out = undistort(img, K, dist)
     ys, xs = np.nonzero(out[:, :, 0] > 100)
     assert math.hypot(xs.mean() - pinhole_uv[0], ys.mean() - pinhole_uv[1]) < 1.0
+
+
+def test_structure_baseline_localizes_fountain():
+    from mace_engine.localize.structure_baseline import evaluate_structure
+
+    r = evaluate_structure(load_capture(shared_path("strecha", "fountain-P11")))
+    s = r["summary"]
+    assert r["points"] > 1000 and s["pct_localized"] == 100.0 and s["median_t_cm"] < 5.0 and s["median_r_deg"] < 0.5

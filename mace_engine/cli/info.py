@@ -5,6 +5,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 from mace_engine.cli.common import add_read_options, read_options
 from mace_engine.data import load_capture
 from mace_engine.data.summary import format_summary, summarize
@@ -45,8 +47,6 @@ def map_summary(path: Path) -> dict:
     h = m.experts[0]
     cams = m.scene.get("mapping_cameras", [])
     centres = [c["c2w"] for c in cams]
-    import numpy as np
-
     pos = np.array(centres)[:, :3, 3] if centres else np.zeros((1, 3))
     return {"path": str(path), "file_mb": path.stat().st_size / 1e6, "encoder": m.encoder,
             "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,

@@ -83,13 +83,11 @@ def evaluate_structure(capture: Capture, cfg: StructureConfig = StructureConfig(
     X, D = build_structure(capture, cfg)
     build_s = time.perf_counter() - t0
     rows = []
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
     for f in capture.split(split):
         t = time.perf_counter()
         image, K = load_frame_image(f, cfg.short_side)
         pts, desc = _sift(image, cfg.max_features)
-        m = np.array([[a.queryIdx, a.trainIdx] for a, b in (p for p in matcher.knnMatch(desc, D, k=2) if len(p) == 2)
-                      if a.distance < cfg.ratio * b.distance], int).reshape(-1, 2) if len(D) >= 2 and len(desc) else np.zeros((0, 2), int)
+        m = _ratio_matches(desc, D, cfg.ratio)
         res = solve_pnp(pts[m[:, 0]], X[m[:, 1]], K, image.shape[1], image.shape[0], cfg.pnp)
         row = {"name": f.name, "localized": res.localized, "inliers": res.inliers, "t_err_cm": None, "r_err_deg": None,
                "timings_ms": {"total": 1e3 * (time.perf_counter() - t)}}

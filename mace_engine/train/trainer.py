@@ -68,7 +68,6 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
                 out.history.append({"it": it, "loss": loss.item(), "valid": valid.float().mean().item(),
                                     "clamp_px": clamp, "lr": sched.get_last_lr()[0]})
                 bar.update_to(it + 1)
-    bar.update_to(cfg.iterations)
     head.eval()
     out.seconds = time.perf_counter() - t0
     out.iterations = cfg.iterations
