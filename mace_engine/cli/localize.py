@@ -50,10 +50,7 @@ def run(args: argparse.Namespace) -> int:
             image, K_work = load_frame_image(frame, loc.map.short_side)
             res = loc.localize(image, K_work)
             row = {"image": str(path), "name": path.name, "status": "localized" if res.pnp.localized else "not localized",
-                   "localized": res.pnp.localized, "c2w": res.pnp.c2w_44.tolist() if res.pnp.localized else None,
-                   "K": K.tolist(), "width": w, "height": h, "inliers": res.pnp.inliers,
-                   "inlier_ratio": res.pnp.inlier_ratio, "expert": res.expert, "reason": res.pnp.reason,
-                   "timings_ms": res.timings_ms}
+                   **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)

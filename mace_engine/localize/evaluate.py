@@ -19,16 +19,13 @@ log = logging.getLogger(__name__)
 
 def evaluate(localizer: Localizer, capture: Capture, split: str = "test", thresholds=DEFAULT_THRESHOLDS) -> dict:
     frames = capture.split(split)
-    # Errors in cm when the capture is metric; otherwise in 1/100 of its unit (named the same).
+    # Errors in cm when the capture is metric; otherwise in 1/100 of its unit (keys named the same).
     rows = []
     with Progress(f"localize {split}", len(frames)) as bar:
         for i, f in enumerate(frames):
             image, K = load_frame_image(f, localizer.map.short_side)
             res = localizer.localize(image, K)
-            row = {"name": f.name, "localized": res.pnp.localized, "inliers": res.pnp.inliers,
-                   "inlier_ratio": res.pnp.inlier_ratio, "expert": res.expert, "timings_ms": res.timings_ms,
-                   "c2w": res.pnp.c2w_44.tolist() if res.pnp.localized else None,
-                   "t_err_cm": None, "r_err_deg": None, "reason": res.pnp.reason}
+            row = {"name": f.name, **res.to_dict(), "t_err_cm": None, "r_err_deg": None}
             if res.pnp.localized:
                 t_err, r_err = pose_errors(f.c2w_44, res.pnp.c2w_44)
                 row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err

@@ -19,6 +19,13 @@ class LocalizeResult:
     expert: int
     timings_ms: dict = field(default_factory=dict)  # encoder, head, ransac, total
 
+    def to_dict(self) -> dict:
+        """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
+        p = self.pnp
+        return {"localized": p.localized, "c2w": p.c2w_44.tolist() if p.localized else None, "inliers": p.inliers,
+                "inlier_ratio": p.inlier_ratio, "expert": self.expert, "reason": p.reason,
+                "timings_ms": self.timings_ms}
+
 
 class Localizer:
     def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool = True):
