@@ -110,3 +110,51 @@ def backproject_depth(K_33: np.ndarray, c2w_44: np.ndarray, pixels_N2: np.ndarra
     cam_N3 = rays_N3 * np.asarray(depth_N, dtype=np.float64)[:, None]
     c2w_44 = np.asarray(c2w_44, dtype=np.float64)
     return cam_N3 @ c2w_44[:3, :3].T + c2w_44[:3, 3]
+
+
+def quat_multiply_wxyz(a_N4: np.ndarray, b_N4: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (w, x, y, z) quaternions, broadcast over leading axes
+    (rotation by b first, then by a)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a_N4, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b_N4, dtype=np.float64), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def wxyz_to_xyzw(q_N4: np.ndarray) -> np.ndarray:
+    return np.roll(np.asarray(q_N4), -1, axis=-1)
+
+
+def xyzw_to_wxyz(q_N4: np.ndarray) -> np.ndarray:
+    return np.roll(np.asarray(q_N4), 1, axis=-1)
+
+
+#: Signed world axes a user can name as "up" (``--up``).
+UP_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
+
+
+def y_up_rotation(up: str) -> np.ndarray:
+    """Proper rotation (3x3, entries 0/+-1) taking the engine world to a Y-up world (glTF, USD with
+    upAxis Y): the named ``up`` axis goes to +Y. ``+z`` (Blender, the synthetic towns) gives the usual
+    (x, y, z) -> (x, z, -y); ``-y`` (OpenCV-style worlds, y down) gives a half turn about x."""
+    if up not in UP_AXES:
+        raise ValueError(f"up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
+    u = np.array(UP_AXES[up], dtype=np.float64)
+    Y = np.array([0.0, 1.0, 0.0])
+    if np.allclose(u, Y):
+        return np.eye(3)
+    if np.allclose(u, -Y):
+        return np.diag([1.0, -1.0, -1.0])
+    axis = np.cross(u, Y)  # a quarter turn about u x Y takes u to Y
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.round(np.eye(3) + K + K @ K)
+
+
+def estimate_up(c2w_N44: np.ndarray) -> str:
+    """The signed world axis closest to "up" for cameras held roughly upright: minus the mean of their
+    OpenCV y (down) axes. Used by ``--up auto``."""
+    down_3 = np.asarray(c2w_N44, dtype=np.float64)[:, :3, 1].mean(axis=0)
+    i = int(np.argmax(np.abs(down_3)))
+    return ("-" if down_3[i] > 0 else "+") + "xyz"[i]

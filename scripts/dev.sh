@@ -33,7 +33,14 @@ cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
   demo) exec "$venv/bin/mace" demo "$@" ;;
-  test) cd "$root" && exec "$venv/bin/python" -m pytest "$@" ;;
+  test)
+    # Khronos' glTF-Validator (npm) for the asset tests, pinned, into .tools/ (ignored by git).
+    validator_version=2.0.0-dev.3.10
+    if command -v npm >/dev/null && [ ! -f "$root/.tools/.gltf-validator-$validator_version" ]; then
+      npm install --silent --no-audit --no-fund --prefix "$root/.tools" "gltf-validator@$validator_version" >&2 \
+        && touch "$root/.tools/.gltf-validator-$validator_version"
+    fi
+    cd "$root" && exec "$venv/bin/python" -m pytest "$@" ;;
   mace) exec "$venv/bin/mace" "$@" ;;
   python) exec "$venv/bin/python" "$@" ;;
   *) echo "usage: scripts/dev.sh demo [--quick] | test [pytest args] | mace ARGS | python ARGS" >&2; exit 2 ;;

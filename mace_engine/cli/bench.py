@@ -24,6 +24,10 @@ def register(sub) -> None:
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
     _outputs(c)
     c.set_defaults(func=run_core)
+    e = bsub.add_parser("export", help="splat format write/read speed and peak memory (PLY, GLB, USD, .splat)")
+    e.add_argument("--splats", type=int, default=1_000_000)
+    _outputs(e)
+    e.set_defaults(func=run_export)
 
 
 def _outputs(p: argparse.ArgumentParser) -> None:
@@ -56,4 +60,12 @@ def run_core(args: argparse.Namespace) -> int:
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization core: {data['iterations']} iterations, buffer {data['buffer']}, "
                        f"short side {data['short_side']}"))
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from mace_engine.bench.export_speed import COLUMNS, run_export_bench
+
+    data = run_export_bench(args.splats)
+    print(write_report(data, COLUMNS, args.json, args.markdown, f"Splat export, {args.splats} Gaussians"))
     return 0

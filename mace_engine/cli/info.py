@@ -1,4 +1,4 @@
-"""``mace info PATH``: summarise a dataset folder or a ``.mace`` map."""
+"""``mace info PATH``: summarise a dataset folder, a ``.mace`` map or a splat file."""
 from __future__ import annotations
 
 import argparse
@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from export.io import SUFFIXES as SPLAT_SUFFIXES
+from export.io import read_splats
 from mace_engine.cli.common import add_read_options, read_options
 from mace_engine.data import load_capture
 from mace_engine.data.summary import format_summary, summarize
@@ -14,9 +16,10 @@ from mace_engine.errors import MaceError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("info", help="summarise a dataset folder or a .mace map",
+    p = sub.add_parser("info", help="summarise a dataset folder, a .mace map or a splat file",
                        description="Summarise a dataset (format, frames per split, image sizes, intrinsics, "
-                                   "extent) or a map file (encoder, experts, resolution, training, size).")
+                                   "extent), a map file (encoder, experts, resolution, training, size) or a "
+                                   "splat file (.ply .glb .gltf .usd[acz] .splat: count, bounds, SH degree, cameras).")
     p.add_argument("path", type=Path, help="dataset folder or .mace map")
     p.add_argument("--json", action="store_true",
                    help="print the loaded capture as JSON: format and frames (name, split, width, height, "
@@ -27,6 +30,8 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     path: Path = args.path
+    if path.is_file() and path.suffix.lower() in SPLAT_SUFFIXES:
+        return _splat_info(path, args.json)
     if path.is_file():
         return _map_info(path, args.json)
     if not path.is_dir():
@@ -69,4 +74,20 @@ def _map_info(path: Path, as_json: bool) -> int:
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
           f"{s['unit']}; working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s")
+    return 0
+
+
+def _splat_info(path: Path, as_json: bool) -> int:
+    splats, cameras = read_splats(path)
+    s = {"path": str(path), "file_mb": path.stat().st_size / 1e6, **splats.summary(), "up": splats.meta.get("up"),
+         "cameras": len(cameras), "cameras_localized": sum(c.localized for c in cameras)}
+    if as_json:
+        print(json.dumps(s))
+        return 0
+    lo, hi = np.array(s["bounds_min"]), np.array(s["bounds_max"])
+    print(f"splats   {s['path']} ({s['file_mb']:.1f} MB)\n"
+          f"count    {s['count']} Gaussians, SH degree {s['sh_degree']}, mean opacity {s['opacity_mean']:.2f}, "
+          f"median scale {s['scale_median']:.3g}\n"
+          f"bounds   {np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} (engine world; up {s['up'] or 'unknown'})\n"
+          f"cameras  {s['cameras']} ({s['cameras_localized']} localized)")
     return 0

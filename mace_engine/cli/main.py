@@ -7,10 +7,11 @@ import signal
 import sys
 
 from mace_engine import __version__, progress
-from mace_engine.cli import bench, demo, evaluate, info, localize, map, synth
+from mace_engine.cli import bench, demo, evaluate, export, info, localize, map, synth
+from export.errors import AssetError
 from mace_engine.errors import MaceError
 
-COMMANDS = (synth, info, map, localize, evaluate, bench, demo)
+COMMANDS = (synth, info, map, localize, evaluate, export, bench, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda signum, frame: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
         return args.func(args)
-    except MaceError as e:
+    except (MaceError, AssetError) as e:
         print(f"mace {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

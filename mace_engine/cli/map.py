@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from mace_engine.cli.common import add_read_options, read_options
-from mace_engine.data import load_capture
+from mace_engine.data import Capture, load_capture
 from mace_engine.train.buffer import BufferConfig
 from mace_engine.train.mapping import MapConfig, build_map
 from mace_engine.train.trainer import TrainConfig
@@ -26,7 +26,9 @@ def register(sub) -> None:
                    help=f"training iterations (default {DEFAULTS.train.iterations})")
     p.add_argument("--batch", type=int, default=DEFAULTS.train.batch, help="cells per iteration")
     p.add_argument("--buffer", type=int, default=DEFAULTS.buffer.size, help="training buffer size in cells")
-    p.add_argument("--short-side", type=int, default=DEFAULTS.buffer.short_side, help="working resolution")
+    p.add_argument("--short-side", type=int, default=None,
+                   help=f"working resolution: short image side in pixels (default {DEFAULTS.buffer.short_side}, "
+                        "or the photos' own when smaller: upsampling adds no detail)")
     p.add_argument("--width", type=int, default=DEFAULTS.width, help="head width")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--seed", type=int, default=0)
@@ -34,17 +36,20 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def config_from_args(args: argparse.Namespace) -> MapConfig:
+def config_from_args(args: argparse.Namespace, capture: Capture) -> MapConfig:
+    short_side = args.short_side
+    if short_side is None:
+        short_side = min(DEFAULTS.buffer.short_side, min(min(f.width, f.height) for f in capture.split("train")))
     return MapConfig(encoder=args.encoder, experts=args.experts, decoder_centres=args.decoder_centres,
                      width=args.width, seed=args.seed,
-                     buffer=BufferConfig(size=args.buffer, short_side=args.short_side),
+                     buffer=BufferConfig(size=args.buffer, short_side=short_side),
                      train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16,
                                        seed=args.seed))
 
 
 def run(args: argparse.Namespace) -> int:
     capture = load_capture(args.data, read_options(args), fmt=args.data_format)
-    m = build_map(capture, config_from_args(args), args.out)
+    m = build_map(capture, config_from_args(args, capture), args.out)
     print(f"wrote {args.out}: {len(m.experts)} expert(s), {m.stats['mapping_s']:.0f} s "
           f"(buffer {m.stats['buffer_s']:.0f} s, {m.stats['buffer_cells']} cells, {m.stats['buffer_mb']:.0f} MB; "
           f"training {m.stats['train_s']:.0f} s)")

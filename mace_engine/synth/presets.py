@@ -9,7 +9,10 @@ class Preset:
 
     ``blocks``: city blocks along x and y (each ``block_m`` square, streets ``street_m`` wide between and
     around them); ``districts``: how the block grid is cut into visually distinct districts (x, y).
-    Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel.
+    Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel. The cameras walk
+    the street serpentine (its first ``route_m`` metres when set) twice, ``n_map // 2`` frames a pass: ACE
+    learns depth only from views that overlap, so spacing stays near 1.5 m (consecutive frames then share
+    about three quarters of their view; at 6 m they shared a quarter and one expert could not fit them).
     """
 
     name: str
@@ -20,6 +23,7 @@ class Preset:
     width: int
     height: int
     samples: int
+    route_m: float | None = None
     hfov_deg: float = 70.0
     block_m: float = 20.0
     street_m: float = 8.0
@@ -34,9 +38,11 @@ class Preset:
 
 
 PRESETS = {
-    # Tests: two districts, a short loop, small frames (well under a minute to render on 2 cores).
-    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=48, n_query=12, width=160, height=120, samples=8),
-    # The demo scene: a 148 m x 92 m town in six districts (204 m x 148 m with its outskirts).
-    "default": Preset("default", blocks=(5, 3), districts=(3, 2), n_map=400, n_query=100,
-                      width=320, height=240, samples=16),
+    # Tests: two districts, one street walked both ways (56 m, 1.4 m spacing), small frames (~2 min to render).
+    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=80, n_query=16, width=160, height=120, samples=8,
+                   route_m=56.0),
+    # The demo scene: a 120 m x 64 m town in four districts (176 m x 120 m with its outskirts), 392 m of
+    # streets walked twice at 1.5 m spacing.
+    "default": Preset("default", blocks=(4, 2), districts=(2, 2), n_map=520, n_query=104,
+                      width=320, height=240, samples=10),
 }

@@ -12,7 +12,7 @@ import numpy as np
 
 from mace_engine.synth.presets import Preset
 
-SPEC_VERSION = 3
+SPEC_VERSION = 4
 EYE_HEIGHT_M = 1.7
 STYLES = ("oldtown", "downtown", "industrial", "residential", "park", "harbour")
 
@@ -138,6 +138,21 @@ def _serpentine(preset: Preset) -> np.ndarray:
     return np.array(pts, dtype=np.float64)
 
 
+def _truncate(poly_P2: np.ndarray, length_m: float | None) -> np.ndarray:
+    """The first ``length_m`` metres of a polyline (all of it when None)."""
+    if length_m is None:
+        return poly_P2
+    out, left = [poly_P2[0]], length_m
+    for a, b in zip(poly_P2[:-1], poly_P2[1:]):
+        seg = np.linalg.norm(b - a)
+        if seg >= left:
+            out.append(a + (b - a) * left / seg)
+            break
+        out.append(b)
+        left -= seg
+    return np.array(out)
+
+
 def _sample_polyline(poly_P2: np.ndarray, n: int, offset_frac: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``n`` points evenly spaced by arc length (shifted by ``offset_frac`` of a spacing).
     Returns positions (n, 2), unit tangents (n, 2) and arc lengths (n,)."""
@@ -175,7 +190,7 @@ def _trajectory(rng: np.random.Generator, preset: Preset, n: int, split: str) ->
     the left of the direction of travel, once 35 degrees to the right, so consecutive frames overlap
     (ACE learns depth from that overlap). Queries walk 1.2 m to the side, lower, at positions between
     the mapping ones, looking 45 degrees to either side."""
-    poly = _serpentine(preset)
+    poly = _truncate(_serpentine(preset), preset.route_m)
     is_query = split == "test"
     K = intrinsics(preset)
     frames = []
