@@ -24,10 +24,25 @@ def register(sub) -> None:
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
     _outputs(c)
     c.set_defaults(func=run_core)
+    lo = bsub.add_parser("localization", help="ACE, Poker, MACE and its ablations on one capture (the paper's table)")
+    lo.add_argument("data", type=Path)
+    lo.add_argument("--experts", type=int, default=4)
+    lo.add_argument("--iterations", type=int, default=None)
+    lo.add_argument("--buffer", type=int, default=None)
+    lo.add_argument("--short-side", type=int, default=None)
+    lo.add_argument("--feature-noise", type=float, default=None)
+    lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
+    _outputs(lo)
+    lo.set_defaults(func=run_localization)
     e = bsub.add_parser("export", help="splat format write/read speed and peak memory (PLY, GLB, USD, .splat)")
     e.add_argument("--splats", type=int, default=1_000_000)
     _outputs(e)
     e.set_defaults(func=run_export)
+    r = bsub.add_parser("raster", help="CPU rasterizer forward + backward, one Gaussian per pixel")
+    r.add_argument("--reps", type=int, default=3)
+    r.add_argument("--tiles", default="8,16", help="tile sizes to compare")
+    _outputs(r)
+    r.set_defaults(func=run_raster)
 
 
 def _outputs(p: argparse.ArgumentParser) -> None:
@@ -68,4 +83,35 @@ def run_export(args: argparse.Namespace) -> int:
 
     data = run_export_bench(args.splats)
     print(write_report(data, COLUMNS, args.json, args.markdown, f"Splat export, {args.splats} Gaussians"))
+    return 0
+
+
+def run_raster(args: argparse.Namespace) -> int:
+    from mace_engine.bench.raster_speed import COLUMNS, run_raster_bench
+
+    data = run_raster_bench(tiles=tuple(int(t) for t in args.tiles.split(",")), reps=args.reps)
+    print(write_report(data, COLUMNS, args.json, args.markdown, "CPU Gaussian rasterizer, forward + backward"))
+    return 0
+
+
+def _map_config(args: argparse.Namespace):
+    import dataclasses
+
+    from mace_engine.train.mapping import MapConfig
+
+    cfg = MapConfig()
+    train = dataclasses.replace(cfg.train, iterations=args.iterations or cfg.train.iterations,
+                                feature_noise=cfg.train.feature_noise if getattr(args, "feature_noise", None) is None
+                                else args.feature_noise)
+    buffer = dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
+                                 short_side=args.short_side or cfg.buffer.short_side)
+    return dataclasses.replace(cfg, train=train, buffer=buffer)
+
+
+def run_localization(args: argparse.Namespace) -> int:
+    from mace_engine.bench.localization import COLUMNS, run_localization_bench
+
+    data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure)
+    print(write_report(data, COLUMNS, args.json, args.markdown,
+                       f"Localization: {args.data} ({data['iterations']} iterations, K = {args.experts})"))
     return 0

@@ -10,7 +10,7 @@ from mace_engine.cli.common import add_read_options, read_options
 from mace_engine.data import load_capture
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.evaluate import evaluate, write_pose_lines
-from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.localizer import ROUTINGS, Localizer
 from mace_engine.localize.pnp import PnPConfig
 from mace_engine.model.mapfile import load_map
 
@@ -22,13 +22,15 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-inlier-ratio", type=float, default=d.min_inlier_ratio,
                    help="smaller share of cells as inliers: not localized")
     p.add_argument("--encoder-path", default=None, help="another path to the map's encoder weights (ace:PATH)")
+    p.add_argument("--routing", default="gate", choices=ROUTINGS,
+                   help="gate: the map's gate picks one expert (MACE); all: every expert tries, most inliers win (Poker)")
 
 
 def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
     return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers,
-                                          min_inlier_ratio=args.min_inlier_ratio))
+                                          min_inlier_ratio=args.min_inlier_ratio), routing=args.routing)
 
 
 def register(sub) -> None:

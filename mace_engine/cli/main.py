@@ -7,11 +7,11 @@ import signal
 import sys
 
 from mace_engine import __version__, progress
-from mace_engine.cli import bench, demo, evaluate, export, info, localize, map, synth
+from mace_engine.cli import bench, demo, evaluate, export, info, localize, map, splat, synth
 from export.errors import AssetError
 from mace_engine.errors import MaceError
 
-COMMANDS = (synth, info, map, localize, evaluate, export, bench, demo)
+COMMANDS = (synth, info, map, localize, evaluate, splat, export, bench, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,7 +5,9 @@ import argparse
 from pathlib import Path
 
 from mace_engine.cli.common import add_read_options, read_options
-from mace_engine.data import Capture, load_capture
+from mace_engine.data import load_capture
+from mace_engine.errors import MaceError
+from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.buffer import BufferConfig
 from mace_engine.train.mapping import MapConfig, build_map
 from mace_engine.train.trainer import TrainConfig
@@ -18,7 +20,9 @@ def register(sub) -> None:
                        description="Train scene-coordinate expert(s) on a capture's training images and poses.")
     p.add_argument("data", type=Path, help="dataset folder")
     p.add_argument("-o", "--out", type=Path, required=True, help="map file to write (.mace)")
-    p.add_argument("--experts", type=int, default=1, help="number of experts (1 = ACE)")
+    p.add_argument("--experts", default="1", help="number of experts: 1 = ACE, K > 1 = MACE, auto = from the "
+                                                  "cameras' footprint (one per 2500 m^2, at most 8)")
+    p.add_argument("--no-balance", action="store_true", help="MACE without ALF-LB (router bias stays 0)")
     p.add_argument("--encoder", default="xfeat", help="xfeat (default) or ace:PATH to ACE's encoder weights")
     p.add_argument("--decoder-centres", type=int, default=DEFAULTS.decoder_centres,
                    help=f"position-decoder centres (k-means of the cameras); 1 = ACE's mean (default {DEFAULTS.decoder_centres})")
@@ -30,26 +34,29 @@ def register(sub) -> None:
                    help=f"working resolution: short image side in pixels (default {DEFAULTS.buffer.short_side}, "
                         "or the photos' own when smaller: upsampling adds no detail)")
     p.add_argument("--width", type=int, default=DEFAULTS.width, help="head width")
+    p.add_argument("--feature-noise", type=float, default=DEFAULTS.train.feature_noise,
+                   help="feature noise during training, fraction of each channel's spread (GLACE's diffusion)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--seed", type=int, default=0)
     add_read_options(p)
     p.set_defaults(func=run)
 
 
-def config_from_args(args: argparse.Namespace, capture: Capture) -> MapConfig:
-    short_side = args.short_side
-    if short_side is None:
-        short_side = min(DEFAULTS.buffer.short_side, min(min(f.width, f.height) for f in capture.split("train")))
-    return MapConfig(encoder=args.encoder, experts=args.experts, decoder_centres=args.decoder_centres,
+def config_from_args(args: argparse.Namespace) -> MapConfig:
+    short_side = args.short_side or DEFAULTS.buffer.short_side  # build_map never upsamples past the photos
+    if args.experts != "auto" and not (args.experts.isdigit() and int(args.experts) >= 1):
+        raise MaceError(f"--experts must be a positive integer or auto, got {args.experts!r}")
+    experts = 0 if args.experts == "auto" else int(args.experts)
+    return MapConfig(encoder=args.encoder, experts=experts, balance=BalanceConfig(enabled=not args.no_balance), decoder_centres=args.decoder_centres,
                      width=args.width, seed=args.seed,
                      buffer=BufferConfig(size=args.buffer, short_side=short_side),
-                     train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16,
+                     train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16, feature_noise=args.feature_noise,
                                        seed=args.seed))
 
 
 def run(args: argparse.Namespace) -> int:
     capture = load_capture(args.data, read_options(args), fmt=args.data_format)
-    m = build_map(capture, config_from_args(args, capture), args.out)
+    m = build_map(capture, config_from_args(args), args.out)
     print(f"wrote {args.out}: {len(m.experts)} expert(s), {m.stats['mapping_s']:.0f} s "
           f"(buffer {m.stats['buffer_s']:.0f} s, {m.stats['buffer_cells']} cells, {m.stats['buffer_mb']:.0f} MB; "
           f"training {m.stats['train_s']:.0f} s)")

@@ -1,4 +1,7 @@
-"""Localize one image with a map: encoder -> (routed) expert -> one 3D point per cell -> PnP."""
+"""Localize one image with a map: encoder -> gate -> ONE expert -> one 3D point per cell -> PnP.
+
+Routing: ``gate`` (MACE; a one-expert map needs none), or ``all`` (Poker: every expert localizes the image
+and the most inliers win; K times the head and RANSAC cost, the baseline MACE is measured against)."""
 from __future__ import annotations
 
 import time
@@ -9,45 +12,85 @@ import torch
 
 from mace_engine.encoders import Encoder, cell_centers
 from mace_engine.localize.pnp import PnPConfig, PnPResult, solve_pnp
+from mace_engine.model.gate import embed, gate_from_state_dict
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.train.buffer import to_tensor
+
+ROUTINGS = ("gate", "all")
 
 
 @dataclass
 class LocalizeResult:
     pnp: PnPResult
     expert: int
-    timings_ms: dict = field(default_factory=dict)  # encoder, head, ransac, total
+    timings_ms: dict = field(default_factory=dict)  # encoder, gate, head, ransac, total
+    confidence: float = 1.0  # the gate's probability for the routed expert (1 with one expert)
 
     def to_dict(self) -> dict:
         """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
         p = self.pnp
         return {"localized": p.localized, "c2w": p.c2w_44.tolist() if p.localized else None, "inliers": p.inliers,
-                "inlier_ratio": p.inlier_ratio, "expert": self.expert, "reason": p.reason,
-                "timings_ms": self.timings_ms}
+                "inlier_ratio": p.inlier_ratio, "expert": self.expert, "gate_confidence": self.confidence,
+                "reason": p.reason, "timings_ms": self.timings_ms}
 
 
 class Localizer:
-    def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool = True):
+    def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool = True,
+                 routing: str = "gate"):
+        if routing not in ROUTINGS:
+            raise ValueError(f"routing must be one of {ROUTINGS}, got {routing!r}")
         self.map = scene_map
         self.encoder = encoder
         self.pnp = pnp
         self.bf16 = bf16
+        self.routing = routing
+        self.gate = gate_from_state_dict(scene_map.gate["state_dict"]) if scene_map.gate else None
 
     @torch.no_grad()
-    def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
-        """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
+    def route(self, feats_Chw: torch.Tensor) -> tuple[int, float]:
+        if self.gate is None:
+            return 0, 1.0
+        k, conf = self.gate.route(embed(feats_Chw)[None])
+        return int(k[0]), float(conf[0])
+
+    @torch.no_grad()
+    def expert_points(self, feats_Chw: torch.Tensor, expert: int) -> torch.Tensor:
+        C = feats_Chw.shape[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            return self.map.experts[expert].points(feats_Chw.reshape(C, -1).T).float()
+
+    @torch.no_grad()
+    def predict(self, image_HW3: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, int, dict]:
+        """Encoder features ``(C, h, w)``, the routed expert's scene coordinates per cell ``(h * w, 3)``
+        (world frame, row-major over the cell grid), the expert index and stage timings (ms, with the
+        gate's confidence under ``"confidence"``)."""
         t0 = time.perf_counter()
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
         t1 = time.perf_counter()
-        C, h, w = feats.shape
-        expert = 0
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            pts_N3 = self.map.experts[expert].points(feats.reshape(C, -1).T).float()
+        expert, conf = self.route(feats)
         t2 = time.perf_counter()
+        pts_N3 = self.expert_points(feats, expert)
+        t3 = time.perf_counter()
+        return feats, pts_N3, expert, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1), "head": 1e3 * (t3 - t2),
+                                       "confidence": conf}
+
+    def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
+        """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
+        t0 = time.perf_counter()
+        feats, pts_N3, expert, timings = self.predict(image_HW3)
+        conf = timings.pop("confidence")
+        _, h, w = feats.shape
         H, W = image_HW3.shape[:2]
         pix_N2 = cell_centers(h, w, self.encoder.cell_offset_px).reshape(-1, 2).numpy()
+        t2 = time.perf_counter()
         res = solve_pnp(pix_N2, pts_N3.numpy(), K_33, W, H, self.pnp)
+        if self.routing == "all" and len(self.map.experts) > 1:
+            for k in range(len(self.map.experts)):
+                if k == expert:
+                    continue
+                r = solve_pnp(pix_N2, self.expert_points(feats, k).numpy(), K_33, W, H, self.pnp)
+                if r.inliers > res.inliers:
+                    res, expert = r, k
+            conf = float("nan")
         t3 = time.perf_counter()
-        return LocalizeResult(res, expert, {"encoder": 1e3 * (t1 - t0), "head": 1e3 * (t2 - t1),
-                                            "ransac": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)})
+        return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}, conf)

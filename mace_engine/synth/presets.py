@@ -11,8 +11,9 @@ class Preset:
     around them); ``districts``: how the block grid is cut into visually distinct districts (x, y).
     Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel. The cameras walk
     the street serpentine (its first ``route_m`` metres when set) twice, ``n_map // 2`` frames a pass: ACE
-    learns depth only from views that overlap, so spacing stays near 1.5 m (consecutive frames then share
-    about three quarters of their view; at 6 m they shared a quarter and one expert could not fit them).
+    learns depth only from views that see the same surface with similar features, so frames are dense
+    (0.35 m on tiny: consecutive frames share ~85 % of their view; at 1.4 m spacing one expert put points
+    25-70x too deep, at 6 m it could not even fit its training frames).
     """
 
     name: str
@@ -38,11 +39,12 @@ class Preset:
 
 
 PRESETS = {
-    # Tests: two districts, one street walked both ways (56 m, 1.4 m spacing), small frames (~2 min to render).
-    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=80, n_query=16, width=160, height=120, samples=8,
-                   route_m=56.0),
-    # The demo scene: a 120 m x 64 m town in four districts (176 m x 120 m with its outskirts), 392 m of
-    # streets walked twice at 1.5 m spacing.
-    "default": Preset("default", blocks=(4, 2), districts=(2, 2), n_map=520, n_query=104,
-                      width=320, height=240, samples=10),
+    # Tests: two districts, 28 m of one street walked twice (0.35 m spacing), small frames (~2.5 min to render).
+    "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=160, n_query=16, width=160, height=120, samples=8,
+                   route_m=28.0),
+    # The demo scene: a 4 x 2 block town in four districts with 12 m streets; the cameras walk the first
+    # 200 m of the street serpentine (a 128 m street, the 32 m one joining it to the next, 40 m of that)
+    # twice, 0.6 m apart.
+    "default": Preset("default", blocks=(4, 2), districts=(2, 2), n_map=640, n_query=120,
+                      width=320, height=240, samples=10, route_m=200.0, street_m=12.0),
 }

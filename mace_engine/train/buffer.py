@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class BufferConfig:
     size: int = 2_000_000          # cells; ACE uses 8M (GPU). See the README for the trade-off.
-    short_side: int = 480
+    short_side: int = 480  # an upper bound: photos smaller than this are used as they are (see build_map)
     max_passes: int = 200          # cap on augmented passes over the mapping images
     augment: AugmentConfig = AugmentConfig()
     batch_views: int = 4

@@ -1,13 +1,17 @@
-"""``mace map``: capture -> training buffer -> expert head(s) -> ``.mace`` map file.
+"""``mace map``: capture -> training buffer -> expert head(s) [-> gate -> joint fine-tuning] -> ``.mace``.
 
-This issue's scope is one expert (= ACE, with or without the position decoder); MACE's K experts and
-gate build on the same pieces.
+One expert is ACE (with or without the position decoder). K > 1 is MACE: k-means regions of the mapping
+cameras, one expert pretrained per region (each with its own decoder centres), a gate trained toward
+the best expert per image with ALF-LB balancing, then gate and experts fine-tuned jointly. The iteration
+budget ``train.iterations`` is shared so that mapping costs about one ACE map: experts get
+(1 - joint_fraction) x I / K iterations each, the joint phase joint_fraction x I / K steps (each step runs
+all K experts).
 """
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +19,16 @@ import torch
 
 from mace_engine.data import Capture
 from mace_engine.encoders import make_encoder
-from mace_engine.errors import MaceError
+from mace_engine.model.gate import Gate, GateConfig
 from mace_engine.model.head import ExpertHead, HeadConfig
 from mace_engine.model.kmeans import kmeans
 from mace_engine.model.mapfile import SceneMap, save_map
-from mace_engine.train.buffer import BufferConfig, build_buffer
+from mace_engine.train.balance import BalanceConfig, Balancer
+from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer
+from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
+                                             train_gate)
+from mace_engine.train.joint import JointConfig, train_joint
+from mace_engine.train.partition import auto_experts, partition_cameras
 from mace_engine.train.trainer import TrainConfig, train_head
 
 log = logging.getLogger(__name__)
@@ -28,12 +37,16 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class MapConfig:
     encoder: str = "xfeat"
-    experts: int = 1
+    experts: int = 1  # 0: auto (from the cameras' footprint)
     decoder_centres: int = 50
     width: int = 512
     blocks: int = 1
     buffer: BufferConfig = field(default_factory=BufferConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    balance: BalanceConfig = field(default_factory=BalanceConfig)
+    gate: GateTrainConfig = field(default_factory=GateTrainConfig)
+    joint: JointConfig = field(default_factory=JointConfig)
+    joint_fraction: float = 0.2
     seed: int = 0
 
 
@@ -47,29 +60,92 @@ def decoder_centres(centers_N3: np.ndarray, n: int, seed: int) -> torch.Tensor:
     return torch.from_numpy(C).float()
 
 
+def working_short_side(frames, short_side: int) -> int:
+    """The working resolution: ``short_side``, or the photos' own short side when smaller (upsampling adds
+    no detail, only cost)."""
+    return min(short_side, min(min(f.width, f.height) for f in frames))
+
+
 def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> SceneMap:
-    if cfg.experts != 1:
-        raise MaceError("--experts > 1 (MACE) is not built yet: this engine maps one expert (ACE)")
     torch.manual_seed(cfg.seed)
     frames = capture.split("train")
+    cfg = replace(cfg, buffer=replace(cfg.buffer, short_side=working_short_side(frames, cfg.buffer.short_side)))
+    positions = capture.camera_centers("train")
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)
     buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed)
     t_buffer = time.perf_counter() - t0
-    centres = decoder_centres(capture.camera_centers("train"), cfg.decoder_centres, cfg.seed)
-    head = ExpertHead(HeadConfig(encoder.channels, cfg.width, cfg.blocks, len(centres)), centres)
-    log_ = train_head(head, buf, cfg.train, task="train expert")
+    K = cfg.experts if cfg.experts > 0 else auto_experts(positions)
+    labels, _ = partition_cameras(positions, K, cfg.seed)
+    stats = {"buffer_s": t_buffer, "buffer_cells": len(buf), "buffer_mb": buf.memory_bytes() / 1e6,
+             "cluster_sizes": np.bincount(labels, minlength=K).tolist()}
+    if K == 1:
+        heads, gate_info, routed = [_train_expert(encoder, buf, positions, None, cfg, cfg.train.iterations, stats)], None, labels
+    else:
+        heads, gate_info, routed = _train_mace(encoder, buf, frames, positions, labels, cfg, stats)
+    stats["train_s"] = time.perf_counter() - t0 - t_buffer
     cams = [{"name": f.name, "K": f.K_33.tolist(), "width": f.width, "height": f.height,
-             "c2w": f.c2w_44.tolist(), "expert": 0} for f in frames]
+             "c2w": f.c2w_44.tolist(), "cluster": int(labels[i]), "expert": int(routed[i])} for i, f in enumerate(frames)]
+    stats["mapping_s"] = time.perf_counter() - t0
     scene_map = SceneMap(
-        encoder=encoder.info.to_dict(), short_side=cfg.buffer.short_side, experts=[head],
-        config={"map": _jsonable(asdict(cfg))},
+        encoder=encoder.info.to_dict(), short_side=cfg.buffer.short_side, experts=heads,
+        config={"map": _jsonable(asdict(cfg)), "experts": K},
         scene={"unit": capture.unit, "format": capture.format, "root": str(capture.root), "mapping_cameras": cams},
-        stats={"buffer_s": t_buffer, "train_s": log_.seconds, "mapping_s": time.perf_counter() - t0,
-               "buffer_cells": len(buf), "buffer_mb": buf.memory_bytes() / 1e6, "history": log_.history})
+        stats=stats, gate=gate_info)
     if out is not None:
         save_map(scene_map, out)
     return scene_map
+
+
+def _train_expert(encoder, buf: TrainingBuffer, positions: np.ndarray, frame_ids: np.ndarray | None, cfg: MapConfig,
+                  iterations: int, stats: dict, k: int = 0) -> ExpertHead:
+    """One expert on the cells of ``frame_ids`` (all frames when None), decoder centres from their cameras."""
+    pos = positions if frame_ids is None else positions[frame_ids]
+    centres = decoder_centres(pos, cfg.decoder_centres, cfg.seed)
+    head = ExpertHead(HeadConfig(encoder.channels, cfg.width, cfg.blocks, len(centres)), centres)
+    rows = None
+    if frame_ids is not None:
+        in_cluster = torch.zeros(int(buf.frame_V.max()) + 1, dtype=torch.bool)
+        in_cluster[torch.as_tensor(frame_ids)] = True
+        rows = torch.nonzero(in_cluster[buf.frame_V[buf.view_N]]).squeeze(1)
+    train_cfg = replace(cfg.train, iterations=iterations, seed=cfg.train.seed + k)
+    log_ = train_head(head, buf, train_cfg, rows=rows, task=f"train expert {k}")
+    stats.setdefault("expert_history", []).append(log_.history)
+    return head
+
+
+def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, labels: np.ndarray, cfg: MapConfig,
+                stats: dict) -> tuple[list[ExpertHead], dict, np.ndarray]:
+    K = int(labels.max()) + 1
+    per_expert = max(1, round((1 - cfg.joint_fraction) * cfg.train.iterations / K))
+    heads = [_train_expert(encoder, buf, positions, np.nonzero(labels == k)[0], cfg, per_expert, stats, k)
+             for k in range(K)]
+    t = time.perf_counter()
+    emb = image_embeddings(encoder, frames, cfg.buffer.short_side)
+    rows_F = rows_per_frame(buf, len(frames))
+    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed)
+    target = losses.argmin(dim=1)
+    gate = Gate(GateConfig(channels=emb.shape[1] // 2, experts=K))
+    balancer = Balancer(gate.bias_K, cfg.balance)
+    gate_hist = train_gate(gate, emb, target, replace(cfg.gate, seed=cfg.seed), balancer, cfg.balance.tau)
+    stats["gate_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    joint_its = max(0, round(cfg.joint_fraction * cfg.train.iterations / K))
+    joint_hist = train_joint(gate, heads, buf, emb, rows_F,
+                             replace(cfg.joint, iterations=joint_its, seed=cfg.seed, bf16=cfg.train.bf16,
+                                     feature_noise=cfg.train.feature_noise), balancer, cfg.balance.tau) if joint_its else []
+    stats["joint_s"] = time.perf_counter() - t
+    routed, conf = gate.route(emb)
+    stats["routing"] = {"target_accuracy": float((routed == target).float().mean()),
+                        "cluster_accuracy": float((routed.numpy() == labels).mean()),
+                        "usage": np.bincount(routed.numpy(), minlength=K).tolist(),
+                        "confidence_median": float(conf.median())}
+    log.info("MACE: %d experts, routing on training images: %.1f%% to the best expert, %.1f%% to their cluster; "
+             "usage %s", K, 100 * stats["routing"]["target_accuracy"], 100 * stats["routing"]["cluster_accuracy"],
+             stats["routing"]["usage"])
+    gate_info = {"state_dict": gate.state_dict(), "balance": cfg.balance.enabled, "tau": cfg.balance.tau,
+                 "history": {"gate": gate_hist, "joint": joint_hist}, "targets": target.tolist()}
+    return heads, gate_info, routed.numpy()
 
 
 def _jsonable(d):

@@ -24,6 +24,10 @@ class TrainConfig:
     lr_start: float = 5e-4
     bf16: bool = True
     seed: int = 0
+    #: Gaussian noise added to the input features, as a fraction of each channel's spread in the buffer
+    #: (GLACE's feature diffusion): a head that cannot memorise exact features must map a point's
+    #: features from neighbouring views to one place, which pins its depth.
+    feature_noise: float = 0.0
     loss: LossConfig = field(default_factory=LossConfig)
 
 
@@ -43,6 +47,7 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr_max, total_steps=cfg.iterations,
                                                 div_factor=cfg.lr_max / cfg.lr_start, pct_start=0.25,
                                                 cycle_momentum=False)
+    std_C = buf.feats_NC[rows[:: max(1, len(rows) // 100_000)]].float().std(dim=0) if cfg.feature_noise > 0 else None
     head.train()
     out = TrainLog()
     perm = rows[torch.randperm(len(rows), generator=gen)]
@@ -56,8 +61,11 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
             pos += cfg.batch
             view = buf.view_N[idx]
             clamp = soft_clamp_width(it / cfg.iterations, cfg.loss)
+            feats_NC = buf.feats_NC[idx].float()
+            if cfg.feature_noise > 0:
+                feats_NC = feats_NC + cfg.feature_noise * std_C * torch.randn(feats_NC.shape, generator=gen)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                pred_N3 = head.points(buf.feats_NC[idx].float())
+                pred_N3 = head.points(feats_NC)
             loss, valid = reprojection_loss(pred_N3.float(), buf.pixel_N2[idx], buf.w2c_V34[view], buf.K_V33[view],
                                             clamp, cfg.loss)
             opt.zero_grad(set_to_none=True)

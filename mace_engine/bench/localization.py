@@ -1,0 +1,138 @@
+"""``mace bench localization DATA``: the paper's table in one run on one machine: ACE (1 expert), Poker
+(the MACE map's K experts, all run, most inliers win), MACE, MACE w/o ALF-LB, MACE w/o decoder, plus a
+figure (training cameras top-down coloured by the expert the gate routes them to; expert usage on the
+queries with and without balancing)."""
+from __future__ import annotations
+
+import dataclasses
+import platform
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mace_engine.data import Capture, load_capture
+from mace_engine.encoders import make_encoder
+from mace_engine.localize.evaluate import evaluate
+from mace_engine.localize.localizer import Localizer
+from mace_engine.model.mapfile import SceneMap
+from mace_engine.train.balance import BalanceConfig
+from mace_engine.train.mapping import MapConfig, build_map
+
+COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
+           "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min", "routing_accuracy"]
+
+
+def active_mb(m: SceneMap, experts_run: int) -> float:
+    """Weights touched per query: the experts run (fp16, as stored) plus the gate (float32)."""
+    gate = sum(v.numel() * 4 for k, v in m.gate["state_dict"].items() if k != "bias_K") if m.gate else 0
+    return (experts_run * m.expert_bytes() + gate) / 1e6
+
+
+def routing_accuracy(loc: Localizer, m: SceneMap, capture: Capture, frames_result: list[dict]) -> float | None:
+    """Share of queries routed to the expert of the region holding their nearest mapping camera, or to one
+    that localizes them with at least as many inliers."""
+    if len(m.experts) < 2:
+        return None
+    from mace_engine.data.images import load_frame_image
+    from mace_engine.encoders import cell_centers
+    from mace_engine.localize.pnp import solve_pnp
+
+    cams = m.scene["mapping_cameras"]
+    pos = np.array([np.array(c["c2w"])[:3, 3] for c in cams])
+    labels = np.array([c["cluster"] for c in cams])
+    ok = 0
+    tests = capture.split("test")
+    for f, row in zip(tests, frames_result):
+        want = int(labels[np.argmin(((pos - f.c2w_44[:3, 3]) ** 2).sum(1))])
+        if row["expert"] == want:
+            ok += 1
+            continue
+        image, K = load_frame_image(f, m.short_side)
+        feats = loc.encoder(torch.from_numpy(image).permute(2, 0, 1).float().div(255)[None])[0]
+        pix = cell_centers(*feats.shape[1:], loc.encoder.cell_offset_px).reshape(-1, 2).numpy()
+        alt = solve_pnp(pix, loc.expert_points(feats, want).numpy(), K, image.shape[1], image.shape[0], loc.pnp)
+        ok += int(row["inliers"] >= alt.inliers)
+    return ok / len(tests)
+
+
+def _usage_ratio(frames: list[dict], K: int) -> float:
+    u = np.bincount([f["expert"] for f in frames], minlength=K)
+    return float(u.max() / max(u.min(), 1)) if K > 1 else 1.0
+
+
+def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None) -> dict:
+    capture = load_capture(data)
+    variants = [("ACE", dataclasses.replace(cfg, experts=1)),
+                ("MACE", dataclasses.replace(cfg, experts=experts)),
+                ("MACE w/o ALF-LB", dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False))),
+                ("MACE w/o decoder", dataclasses.replace(cfg, experts=experts, decoder_centres=1))]
+    rows, maps, results = [], {}, {}
+    encoder = make_encoder(cfg.encoder)
+    for name, mcfg in variants:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "scene.mace"
+            m = build_map(capture, mcfg, path)
+            map_mb = path.stat().st_size / 1e6
+        maps[name] = m
+        routings = [("gate", name)] + ([("all", "Poker")] if name == "MACE" else [])
+        for routing, label in routings:
+            loc = Localizer(m, encoder, routing=routing)
+            res = evaluate(loc, capture, "test")
+            results[label] = res
+            s = res["summary"]
+            K = len(m.experts)
+            rows.append({"method": label, "experts": K, "map_mb": map_mb,
+                         "active_mb": active_mb(m, K if routing == "all" else 1), "mapping_s": m.stats["mapping_s"],
+                         **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg",
+                                              "pct_25cm_2deg", "pct_localized")},
+                         "usage_max_over_min": _usage_ratio(res["frames"], K),
+                         "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if routing == "gate" else None,
+                         "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")})
+    if figure is not None:
+        plot_routing(maps["MACE"], results["MACE"], results["MACE w/o ALF-LB"], capture, figure)
+    return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "experts": experts,
+            "short_side": maps["ACE"].short_side, "rows": rows,
+            "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
+                      "active_mb: weights used per query (experts as stored, fp16, plus the gate)",
+                      "usage_max_over_min: queries routed to the busiest / the least used expert"]}
+
+
+def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mace_engine.atomic import atomic_file
+
+    cams = m.scene["mapping_cameras"]
+    pos = np.array([np.array(c["c2w"])[:3, 3] for c in cams])
+    routed = np.array([c["expert"] for c in cams])
+    K = len(m.experts)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2.2, 1]})
+    cmap = plt.get_cmap("tab10")
+    for k in range(K):
+        sel = routed == k
+        a.scatter(pos[sel, 0], pos[sel, 1], s=6, color=cmap(k), label=f"expert {k} ({sel.sum()})")
+    q = np.array([f.c2w_44[:3, 3] for f in capture.split("test")])
+    qe = np.array([f["expert"] for f in mace_res["frames"]])
+    a.scatter(q[:, 0], q[:, 1], s=22, marker="x", c=[cmap(k) for k in qe], label="queries (routed)")
+    a.set_aspect("equal")
+    a.set_title("mapping cameras by routed expert (top view)")
+    a.legend(fontsize=7, loc="best")
+    width = 0.4
+    for off, (res, lab) in zip((-width / 2, width / 2), ((mace_res, "with ALF-LB"), (nobal_res, "without"))):
+        u = np.bincount([f["expert"] for f in res["frames"]], minlength=K)
+        b.bar(np.arange(K) + off, u / max(u.sum(), 1), width, label=lab)
+    b.set_xticks(range(K))
+    b.set_xlabel("expert")
+    b.set_ylabel("share of queries")
+    b.set_title("expert usage on the queries")
+    b.legend()
+    fig.tight_layout()
+    with atomic_file(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)

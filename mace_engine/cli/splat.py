@@ -1,0 +1,42 @@
+"""``mace splat scene.mace DATA -o splats/``: train the Gaussian head on a map's mapping views; write
+per-view and merged splats (INRIA PLY), renders and metrics.json."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from mace_engine.cli.common import add_read_options, read_options
+from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
+from mace_engine.data import load_capture
+from mace_engine.splat.pipeline import SplatJob, run_splat
+
+
+def register(sub) -> None:
+    p = sub.add_parser("splat", help="feed-forward Gaussian splats from a map and its capture",
+                       description="Train the Gaussian head (frozen localizer) for --minutes on the capture's "
+                                   "mapping views; write merged.ply, views/*.ply, input_view.png and "
+                                   "heldout_view.png (photo | render | error x4), metrics.json, history.json.")
+    p.add_argument("map", type=Path)
+    p.add_argument("data", type=Path)
+    p.add_argument("-o", "--out", type=Path, required=True, help="output folder (replaced atomically)")
+    p.add_argument("--minutes", type=float, default=SplatJob().train.minutes, help="head training budget")
+    p.add_argument("--views", type=int, default=SplatJob().max_views, help="mapping views used (evenly spaced)")
+    p.add_argument("--eval-views", type=int, default=SplatJob().eval_views, help="input / held-out views scored")
+    add_pnp_options(p)
+    add_read_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    capture = load_capture(args.data, read_options(args))
+    job = SplatJob(train=dataclasses.replace(SplatJob().train, minutes=args.minutes), max_views=args.views,
+                   eval_views=args.eval_views)
+    m = run_splat(localizer_from_args(args), capture, args.out, job)
+    print(f"wrote {args.out}: {m['n_gaussians']} merged Gaussians; {m['steps']} steps in {m['train_s']:.0f} s; "
+          f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}")
+    return 0
+
+
+def _fmt(d: dict | None) -> str:
+    return "n/a" if d is None else f"PSNR {d['psnr']:.2f} dB, SSIM {d['ssim']:.3f}"

@@ -1,0 +1,55 @@
+"""``render``: Gaussians + a pinhole camera -> image, alpha and depth, differentiable in every Gaussian
+parameter (means, quaternions, scales, opacities, SH)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from mace_engine.render.projection import project
+from mace_engine.render.rasterize import rasterize
+from mace_engine.render.reference import rasterize_dense
+from mace_engine.render.sh import eval_sh
+
+
+@dataclass
+class Gaussians:
+    """Torch counterpart of :class:`export.splats.SplatSet` (same conventions: world frame, (w, x, y, z)
+    quaternions, linear scales, linear opacities in [0, 1], SH (N, K, 3))."""
+
+    means_N3: torch.Tensor
+    quats_N4: torch.Tensor
+    scales_N3: torch.Tensor
+    opacities_N: torch.Tensor
+    sh_NK3: torch.Tensor
+
+
+@dataclass
+class RenderOutput:
+    image_HW3: torch.Tensor
+    alpha_HW: torch.Tensor
+    depth_HW: torch.Tensor  # alpha-weighted camera-frame z (0 where nothing was drawn)
+    n_visible: int
+
+
+def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
+           background_3: torch.Tensor | None = None, tile: int = 16, dense: bool = False) -> RenderOutput:
+    """Render with camera-to-world ``c2w_44`` (OpenCV axes) and ``K_33`` (OpenCV pixels) at width x height.
+    ``dense=True`` uses the reference rasterizer (tests)."""
+    dtype = g.means_N3.dtype
+    c2w = c2w_44.to(dtype)
+    R, t = c2w[:3, :3], c2w[:3, 3]
+    w2c = torch.eye(4, dtype=dtype)
+    w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
+    p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_33.to(dtype), width, height)
+    colors = eval_sh(g.sh_NK3, g.means_N3 - t)
+    feats = torch.cat([colors, p.depths_N[:, None]], dim=1)  # depth rides along as a 4th channel
+    if dense:
+        out, alpha = rasterize_dense(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.valid_N, height, width)
+    else:
+        out, alpha = rasterize(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.radii_N, p.valid_N,
+                               height, width, tile=tile)
+    image = out[..., :3]
+    if background_3 is not None:
+        image = image + (1 - alpha)[..., None] * background_3.to(dtype)
+    return RenderOutput(image, alpha, out[..., 3], int(p.valid_N.sum()))

@@ -1,0 +1,32 @@
+"""One scene from per-view Gaussians: near-transparent ones dropped, then one Gaussian per voxel (the most
+opaque), the voxel edge being ``voxel_px`` pixel footprints at the scene's median depth. Neighbouring
+mapping views see the same surfaces, so without this the scene holds each surface once per view."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from export.splats import SplatSet
+from mace_engine.render import Gaussians
+
+
+def to_splat_set(g: Gaussians, meta: dict | None = None) -> SplatSet:
+    return SplatSet(g.means_N3.detach().numpy(), g.quats_N4.detach().numpy(), g.scales_N3.detach().numpy(),
+                    g.opacities_N.detach().clamp(0, 1).numpy(), g.sh_NK3.detach().numpy(), dict(meta or {}))
+
+
+def concat_gaussians(parts: list[Gaussians]) -> Gaussians:
+    return Gaussians(*(torch.cat(x) for x in zip(*[(p.means_N3, p.quats_N4, p.scales_N3, p.opacities_N, p.sh_NK3)
+                                                     for p in parts])))
+
+
+def merge_views(parts: list[Gaussians], voxel_m: float, min_opacity: float = 0.05) -> Gaussians:
+    g = concat_gaussians([Gaussians(*(t.detach() for t in (p.means_N3, p.quats_N4, p.scales_N3, p.opacities_N,
+                                                            p.sh_NK3))) for p in parts])
+    keep = g.opacities_N >= min_opacity
+    g = Gaussians(*(t[keep] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
+    cells = torch.floor(g.means_N3 / voxel_m).long().numpy()
+    order = np.argsort(-g.opacities_N.numpy(), kind="stable")  # most opaque first: np.unique keeps the first
+    _, first = np.unique(cells[order], axis=0, return_index=True)
+    idx = torch.as_tensor(np.sort(order[first]))
+    return Gaussians(*(t[idx] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))

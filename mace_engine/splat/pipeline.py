@@ -1,0 +1,113 @@
+"""``mace splat``: mapping views -> trained Gaussian head -> per-view and merged splats, renders of input
+and held-out views, metrics. Held-out (test) frames are rendered from the Gaussians of their
+``nearest`` mapping views at their ground-truth poses."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from export.io import write_splats
+from mace_engine.atomic import atomic_dir
+from mace_engine.data import Capture, Frame
+from mace_engine.localize.localizer import Localizer
+from mace_engine.progress import Progress
+from mace_engine.splat.head import GaussianHead, GaussianHeadConfig
+from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set
+from mace_engine.splat.metrics import psnr, ssim
+from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
+from mace_engine.splat.views import SplatView, make_view
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SplatJob:
+    train: SplatConfig = SplatConfig()
+    max_views: int = 128  # mapping views used (evenly spaced)
+    eval_views: int = 16  # input / held-out views scored
+    nearest: int = 2
+    write_views: int = 4  # per-view PLYs written
+    voxel_px: float = 1.0
+
+
+def evenly(items: list, n: int) -> list:
+    if n <= 0 or len(items) <= n:
+        return list(items)
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
+
+
+def nearest_views(frame: Frame, views: list[SplatView], k: int) -> list[int]:
+    """Mapping views closest in position, with viewing direction as a tie-break (1 m per 90 degrees)."""
+    c = frame.c2w_44[:3, 3]
+    f = frame.c2w_44[:3, 2]
+    cost = [np.linalg.norm(v.c2w_44[:3, 3].numpy() - c) + (1 - float(v.c2w_44[:3, 2].numpy() @ f)) for v in views]
+    return list(np.argsort(cost)[:k])
+
+
+def strip(photo_HW3: torch.Tensor, render_HW3: torch.Tensor) -> Image.Image:
+    """photo | render | |error| x 4, side by side."""
+    p, r = photo_HW3.numpy(), render_HW3.clamp(0, 1).numpy()
+    err = np.clip(np.abs(p - r) * 4, 0, 1)
+    return Image.fromarray((np.concatenate([p, r, err], axis=1) * 255).round().astype(np.uint8))
+
+
+@torch.no_grad()
+def score(head: GaussianHead, views: list[SplatView], localizer: Localizer, capture: Capture, job: SplatJob,
+          out: Path) -> dict:
+    scores = {"input_view": [], "heldout_view": []}
+    for i, v in enumerate(evenly(views, job.eval_views)):
+        o = render_view(view_gaussians(head, v), v)
+        target = v.image_3HW.permute(1, 2, 0)
+        scores["input_view"].append((psnr(o.image_HW3, target), ssim(o.image_HW3, target)))
+        if i == 0:
+            strip(target, o.image_HW3).save(out / "input_view.png")
+    test = evenly(capture.split("test"), job.eval_views)
+    for i, f in enumerate(test):
+        tv = make_view(localizer, f)
+        g = concat_gaussians([view_gaussians(head, views[j]) for j in nearest_views(f, views, job.nearest)])
+        o = render_view(g, tv)
+        target = tv.image_3HW.permute(1, 2, 0)
+        scores["heldout_view"].append((psnr(o.image_HW3, target), ssim(o.image_HW3, target)))
+        if i == 0:
+            strip(target, o.image_HW3).save(out / "heldout_view.png")
+    return {k: ({"psnr": float(np.mean([a for a, _ in v])), "ssim": float(np.mean([b for _, b in v])), "n": len(v)}
+                if v else None) for k, v in scores.items()}
+
+
+def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJob = SplatJob()) -> dict:
+    t_start = time.perf_counter()
+    frames = evenly(capture.split("train"), job.max_views)
+    views = []
+    with Progress("splat views", len(frames)) as bar:
+        for i, f in enumerate(frames):
+            views.append(make_view(localizer, f))
+            bar.update_to(i + 1)
+    head = GaussianHead(GaussianHeadConfig(in_channels=views[0].feats_Chw.shape[0]))
+    history = train_gaussian_head(head, views, job.train)
+    with atomic_dir(out_dir) as tmp:
+        (tmp / "views").mkdir()
+        metrics = score(head, views, localizer, capture, job, tmp)
+        meta = {"unit": capture.unit}
+        with torch.no_grad():
+            parts = [view_gaussians(head, v) for v in views]
+        for v, g in list(zip(views, parts))[:: max(1, len(views) // max(job.write_views, 1))][: job.write_views]:
+            write_splats(tmp / "views" / f"{Path(v.name).stem}.ply", to_splat_set(g, meta))
+        median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
+        voxel = job.voxel_px * median_depth / float(views[0].K_33[0, 0])
+        merged = merge_views(parts, voxel)
+        write_splats(tmp / "merged.ply", to_splat_set(merged, meta))
+        metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
+                        "n_gaussians": len(merged.opacities_N), "n_gaussians_per_view": int(parts[0].opacities_N.numel()),
+                        "views": len(views), "voxel_m": voxel, "total_s": time.perf_counter() - t_start,
+                        "lpips": "unavailable (needs backbone weights; none can be downloaded here)"})
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        (tmp / "history.json").write_text(json.dumps(history))
+        torch.save(head.state_dict(), tmp / "gaussian_head.pt")
+    return metrics

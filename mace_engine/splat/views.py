@@ -1,0 +1,70 @@
+"""What the frozen localizer gives the splat head for one view: the photo, encoder features, and a
+per-pixel depth along each pixel's own ray (from the routed expert's scene coordinates, in that view's
+camera frame), plus the camera. Poses: camera-to-world, OpenCV axes; K at the map's working resolution."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from mace_engine.data import Frame
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders.base import STRIDE
+from mace_engine.localize.localizer import Localizer
+from mace_engine.train.buffer import to_tensor
+
+DEPTH_RANGE = (0.05, 1000.0)
+
+
+@dataclass
+class SplatView:
+    name: str
+    image_3HW: torch.Tensor  # [0, 1]
+    feats_Chw: torch.Tensor
+    logdepth_1hw: torch.Tensor  # log camera-frame z of the expert's point per cell
+    depth_HW: torch.Tensor  # upsampled to pixels
+    K_33: torch.Tensor
+    c2w_44: torch.Tensor
+    expert: int
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image_3HW.shape[2], self.image_3HW.shape[1]
+
+    def centres_N3(self) -> torch.Tensor:
+        """Each pixel back-projected along its own ray to ``depth_HW`` (world frame), row-major."""
+        W, H = self.size
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+        rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(self.K_33).T
+        cam = rays * self.depth_HW.reshape(-1, 1)
+        return cam @ self.c2w_44[:3, :3].T + self.c2w_44[:3, 3]
+
+
+def upsample_depth(logdepth_1hw: torch.Tensor, H: int, W: int, cell_offset_px: float) -> torch.Tensor:
+    """Bilinear in log depth, at the exact cell positions (cell j sits at pixel 8 j + offset)."""
+    h, w = logdepth_1hw.shape[-2:]
+    u = (torch.arange(W, dtype=torch.float32) - cell_offset_px) / STRIDE
+    v = (torch.arange(H, dtype=torch.float32) - cell_offset_px) / STRIDE
+    gx = 2 * u / max(w - 1, 1) - 1
+    gy = 2 * v / max(h - 1, 1) - 1
+    grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1)[None]
+    out = F.grid_sample(logdepth_1hw[None].float(), grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return torch.exp(out[0, 0])
+
+
+def make_view(localizer: Localizer, frame: Frame, c2w_44: np.ndarray | None = None) -> SplatView:
+    """The view of ``frame`` at the map's working resolution; ``c2w_44`` overrides its pose (e.g. the
+    localized one for a photo without ground truth)."""
+    image, K = load_frame_image(frame, localizer.map.short_side)
+    feats, pts_N3, expert, _ = localizer.predict(image)
+    C, h, w = feats.shape
+    c2w = torch.as_tensor(frame.c2w_44 if c2w_44 is None else c2w_44, dtype=torch.float32)
+    cam_N3 = (pts_N3 - c2w[:3, 3]) @ c2w[:3, :3]  # world -> camera: R^T (X - t)
+    z = cam_N3[:, 2].clamp(*DEPTH_RANGE).reshape(1, h, w)
+    H, W = image.shape[:2]
+    img = to_tensor(np.ascontiguousarray(image))
+    logdepth = torch.log(z)
+    return SplatView(frame.name, img, feats, logdepth, upsample_depth(logdepth, H, W, localizer.encoder.cell_offset_px),
+                     torch.as_tensor(K, dtype=torch.float32), c2w, expert)

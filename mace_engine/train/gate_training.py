@@ -1,0 +1,100 @@
+"""Training the gate: targets from frozen experts, then a supervised router with ALF-LB.
+
+Target of image i: k* = argmin_k of expert k's reprojection loss on i's cells under i's ground-truth pose
+(soft clamp ``target_clamp_px``). The gate is trained with cross-entropy on its raw logits z (the router
+bias gets no gradient, as in DeepSeek-V3's auxiliary-loss-free balancing: it only steers selection);
+ALF-LB moves the bias from the usage of Gumbel-softmax(z + b) weights."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from mace_engine.data import Frame
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders import Encoder
+from mace_engine.model.gate import Gate, embed
+from mace_engine.model.head import ExpertHead
+from mace_engine.progress import Progress
+from mace_engine.train.balance import Balancer, gumbel_weights
+from mace_engine.train.buffer import TrainingBuffer, to_tensor
+from mace_engine.train.loss import reprojection_loss
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GateTrainConfig:
+    iterations: int = 600
+    batch: int = 64
+    lr: float = 1e-3
+    target_clamp_px: float = 10.0
+    cells_per_image: int = 512
+    seed: int = 0
+
+
+@torch.no_grad()
+def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int) -> torch.Tensor:
+    """(F, 2C) gate inputs of the mapping images at the working resolution (no augmentation)."""
+    out = []
+    with Progress("gate embeddings", len(frames)) as bar:
+        for i, f in enumerate(frames):
+            image, _ = load_frame_image(f, short_side)
+            out.append(embed(encoder(to_tensor(image)[None])[0]))
+            bar.update_to(i + 1)
+    return torch.stack(out)
+
+
+def rows_per_frame(buf: TrainingBuffer, n_frames: int) -> list[torch.Tensor]:
+    frame_N = buf.frame_V[buf.view_N]
+    order = torch.argsort(frame_N, stable=True)
+    counts = torch.bincount(frame_N, minlength=n_frames)
+    return list(torch.split(order, counts.tolist()))
+
+
+@torch.no_grad()
+def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[torch.Tensor], clamp_px: float,
+                  cells: int, seed: int = 0, bf16: bool = True) -> torch.Tensor:
+    """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells."""
+    gen = torch.Generator().manual_seed(seed)
+    out = torch.full((len(rows_F), len(experts)), float("inf"))
+    with Progress("gate targets", len(rows_F)) as bar:
+        for i, rows in enumerate(rows_F):
+            if len(rows) == 0:
+                continue
+            r = rows[torch.randperm(len(rows), generator=gen)[:cells]]
+            view = buf.view_N[r]
+            for k, e in enumerate(experts):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    pred = e.points(buf.feats_NC[r].float()).float()
+                out[i, k], _ = reprojection_loss(pred, buf.pixel_N2[r], buf.w2c_V34[view], buf.K_V33[view], clamp_px)
+            bar.update_to(i + 1)
+    return out
+
+
+def train_gate(gate: Gate, emb_F2C: torch.Tensor, target_F: torch.Tensor, cfg: GateTrainConfig,
+               balancer: Balancer, tau: float) -> list[dict]:
+    """Returns the log: ``[{"it", "loss", "acc", "usage", "bias"}]`` every 50 iterations."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    opt = torch.optim.AdamW(gate.parameters(), lr=cfg.lr, weight_decay=1e-4)  # bias_K is a buffer: no gradient
+    hist = []
+    gate.train()
+    for it in range(cfg.iterations):
+        idx = torch.randint(len(emb_F2C), (min(cfg.batch, len(emb_F2C)),), generator=gen)
+        z = gate(emb_F2C[idx])
+        loss = F.cross_entropy(z, target_F[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        balancer.update(gumbel_weights(z.detach(), gate.bias_K, tau, gen))
+        if it % 50 == 0 or it == cfg.iterations - 1:
+            with torch.no_grad():
+                k = (gate(emb_F2C) + gate.bias_K).argmax(dim=1)
+            hist.append({"it": it, "loss": loss.item(), "acc": (k == target_F).float().mean().item(), **balancer.state()})
+    gate.eval()
+    log.info("gate: target accuracy %.1f%% (training images), usage %s, bias %s", 100 * hist[-1]["acc"],
+             np.round(hist[-1]["usage"], 3).tolist(), np.round(hist[-1]["bias"], 3).tolist())
+    return hist

@@ -1,0 +1,73 @@
+"""Joint fine-tuning of gate and experts, end to end through the reprojection loss.
+
+Each step takes ``images`` mapping images x ``cells`` of their cells; the gate gives each image soft
+weights alpha = Gumbel-softmax(z + b, tau); every expert predicts every cell (K x the cost of one
+expert: training only) and the prediction is y = sum_k alpha_k f_k(x). ALF-LB updates the bias from
+the weights' usage. At inference only argmax(z + b) runs."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+
+from mace_engine.model.gate import Gate
+from mace_engine.model.head import ExpertHead
+from mace_engine.progress import Progress
+from mace_engine.train.balance import Balancer, gumbel_weights
+from mace_engine.train.buffer import TrainingBuffer
+from mace_engine.train.loss import reprojection_loss
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    iterations: int = 200
+    images: int = 8
+    cells: int = 640
+    lr_experts: float = 2e-4
+    lr_gate: float = 5e-4
+    clamp_px: float = 3.0
+    bf16: bool = True
+    feature_noise: float = 0.0
+    seed: int = 0
+
+
+def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_F2C: torch.Tensor,
+                rows_F: list[torch.Tensor], cfg: JointConfig, balancer: Balancer, tau: float) -> list[dict]:
+    gen = torch.Generator().manual_seed(cfg.seed)
+    params = [{"params": [p for e in experts for p in e.parameters()], "lr": cfg.lr_experts},
+              {"params": list(gate.parameters()), "lr": cfg.lr_gate}]
+    opt = torch.optim.AdamW(params)
+    frames_ok = torch.tensor([i for i, r in enumerate(rows_F) if len(r) > 0])
+    std_C = buf.feats_NC[:: max(1, len(buf) // 100_000)].float().std(dim=0) if cfg.feature_noise > 0 else None
+    hist = []
+    for e in experts:
+        e.train()
+    gate.train()
+    with Progress("joint", cfg.iterations) as bar:
+        for it in range(cfg.iterations):
+            img = frames_ok[torch.randint(len(frames_ok), (cfg.images,), generator=gen)]
+            rows = torch.cat([rows_F[i][torch.randint(len(rows_F[i]), (cfg.cells,), generator=gen)] for i in img.tolist()])
+            alpha_BK = gumbel_weights(gate(emb_F2C[img]), gate.bias_K, tau, gen)
+            alpha_NK = alpha_BK.repeat_interleave(cfg.cells, dim=0)
+            feats = buf.feats_NC[rows].float()
+            if std_C is not None:
+                feats = feats + cfg.feature_noise * std_C * torch.randn(feats.shape, generator=gen)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                preds_KN3 = torch.stack([e.points(feats).float() for e in experts])
+            pred_N3 = torch.einsum("nk,knc->nc", alpha_NK, preds_KN3)
+            view = buf.view_N[rows]
+            loss, valid = reprojection_loss(pred_N3, buf.pixel_N2[rows], buf.w2c_V34[view], buf.K_V33[view], cfg.clamp_px)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            balancer.update(alpha_BK)
+            if it % 25 == 0 or it == cfg.iterations - 1:
+                hist.append({"it": it, "loss": loss.item(), "valid": valid.float().mean().item(), **balancer.state()})
+                bar.update_to(it + 1)
+    for e in experts:
+        e.eval()
+    gate.eval()
+    return hist

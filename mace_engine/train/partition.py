@@ -1,0 +1,27 @@
+"""Split the mapping cameras into K regions: k-means of their positions (capture units)."""
+from __future__ import annotations
+
+import numpy as np
+
+from mace_engine.model.kmeans import kmeans
+
+#: ``--experts auto``: one expert per this many square metres of the cameras' ground footprint.
+AREA_PER_EXPERT_M2 = 2500.0
+MAX_AUTO_EXPERTS = 8
+
+
+def partition_cameras(centers_N3: np.ndarray, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(labels (N,) in 0..k-1, centres (k, 3)); every cluster non-empty."""
+    if k == 1:
+        return np.zeros(len(centers_N3), dtype=np.int64), centers_N3.mean(axis=0, keepdims=True)
+    C, labels = kmeans(centers_N3, k, seed)
+    if len(C) < k or np.bincount(labels, minlength=k).min() == 0:
+        raise ValueError(f"cannot split {len(centers_N3)} cameras into {k} non-empty clusters")
+    return labels, C
+
+
+def auto_experts(centers_N3: np.ndarray) -> int:
+    """K from the extent of the two widest axes of the camera positions (a ground footprint)."""
+    ext = np.sort(centers_N3.max(axis=0) - centers_N3.min(axis=0))[::-1]
+    area = float(ext[0] * max(ext[1], 1e-6))
+    return int(np.clip(round(area / AREA_PER_EXPERT_M2), 1, MAX_AUTO_EXPERTS))

@@ -1,0 +1,98 @@
+"""MACE on the tiny scene with K = 2: partition, gate, ALF-LB, joint training, Poker, map round trip."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
+from mace_engine.train.balance import BalanceConfig, Balancer, gumbel_weights
+from mace_engine.train.partition import auto_experts, partition_cameras
+
+
+def mace(*args, timeout=900):
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", *map(str, args)],
+                       capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+@pytest.fixture(scope="module")
+def k2_map(tiny_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mace") / "k2.mace"
+    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000")
+    return out
+
+
+def test_partition_covers_every_frame(tiny_scene):
+    from mace_engine.data import load_capture
+
+    pos = load_capture(tiny_scene).camera_centers("train")
+    labels, centres = partition_cameras(pos, 2)
+    assert labels.shape == (len(pos),) and set(labels.tolist()) == {0, 1} and centres.shape == (2, 3)
+    d = ((pos[:, None] - centres[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(labels, d.argmin(axis=1))  # every camera in its nearest region
+    assert auto_experts(np.array([[0, 0, 0], [100.0, 100.0, 0]])) == 4
+    assert auto_experts(pos) == 1  # 28 m of one street: one expert is enough
+
+
+def test_alf_lb_moves_bias_toward_balance():
+    """A rigged router that always prefers expert 0: the bias of 0 falls, of 1 rises, and routing by
+    z + b ends up using both; with balancing off the bias stays 0."""
+    gen = torch.Generator().manual_seed(0)
+    z = torch.tensor([[2.0, 0.0]]).repeat(64, 1) + 0.3 * torch.randn(64, 2, generator=gen)
+    for enabled, expect_balanced in ((True, True), (False, False)):
+        bias = torch.zeros(2)
+        bal = Balancer(bias, BalanceConfig(enabled=enabled, eta=0.05))
+        first_usage = None
+        for _ in range(300):
+            alpha = gumbel_weights(z, bias, 1.0, gen)
+            bal.update(alpha)
+            first_usage = first_usage if first_usage is not None else bal.usage_K.clone()
+        share_0 = ((z + bias).argmax(dim=1) == 0).float().mean().item()
+        if expect_balanced:
+            assert bias[0] < 0 < bias[1]
+            assert 0.2 < share_0 < 0.8
+        else:
+            assert torch.all(bias == 0) and share_0 > 0.95
+
+
+def test_gate_state_dict_describes_itself():
+    g = Gate(GateConfig(channels=64, experts=3, hidden=32))
+    g.bias_K += torch.tensor([0.1, -0.2, 0.1])
+    h = gate_from_state_dict(g.state_dict())
+    x = embed(torch.randn(64, 5, 7))[None]
+    torch.testing.assert_close(g(x), h(x))
+    assert torch.equal(h.bias_K, g.bias_K) and h.cfg.experts == 3 and h.cfg.hidden == 32
+
+
+def test_mace_map_routes_saves_and_loads(k2_map):
+    from mace_engine.model.mapfile import load_map
+
+    m = load_map(k2_map)
+    assert len(m.experts) == 2 and m.gate is not None
+    r = m.stats["routing"]
+    # the gate routes training frames to the expert that explains them best (or their own region)
+    assert max(r["target_accuracy"], r["cluster_accuracy"]) > 0.9, r
+    assert sum(m.stats["cluster_sizes"]) == len(m.scene["mapping_cameras"]) and min(m.stats["cluster_sizes"]) > 0
+    hist = m.gate["history"]
+    assert hist["gate"] and hist["joint"] and "usage" in hist["joint"][-1] and "bias" in hist["joint"][-1]
+    info = json.loads(mace("info", k2_map, "--json").stdout)
+    assert info["experts"] == 2 and info["gate"] is True
+
+
+def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):
+    rows = {}
+    for routing in ("gate", "all"):
+        out = tmp_path / f"{routing}.json"
+        mace("eval", k2_map, tiny_scene, "--split", "test", "--routing", routing, "--json", out)
+        rows[routing] = json.loads(out.read_text())
+    g, p = rows["gate"], rows["all"]
+    assert g["summary"].keys() == p["summary"].keys() and g["frames"][0].keys() == p["frames"][0].keys()
+    assert {f["expert"] for f in g["frames"]} <= {0, 1} and all(0.5 <= f["gate_confidence"] <= 1 for f in g["frames"])
+    # Poker tries both experts: it never ends with fewer inliers than the gate's choice
+    assert all(fp["inliers"] >= fg["inliers"] for fg, fp in zip(g["frames"], p["frames"]))

@@ -1,0 +1,122 @@
+"""The splat head end to end on the tiny scene (real map, real training), metrics against references,
+degenerate inputs."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from export.io import read_splats
+from mace_engine.render import Gaussians, render
+from mace_engine.splat.metrics import psnr, ssim
+
+
+def ssim_reference(a_HW3: np.ndarray, b_HW3: np.ndarray) -> float:
+    """Wang et al. 2004 with a separable Gaussian window (11, sigma 1.5), valid region only, float64."""
+    x = np.arange(11) - 5
+    g = np.exp(-x ** 2 / (2 * 1.5 ** 2))
+    g /= g.sum()
+
+    def blur(img):
+        out = np.apply_along_axis(lambda r: np.convolve(r, g, mode="valid"), 1, img)
+        return np.apply_along_axis(lambda c: np.convolve(c, g, mode="valid"), 0, out)
+
+    C1, C2 = 0.01 ** 2, 0.03 ** 2
+    vals = []
+    for c in range(3):
+        a, b = a_HW3[..., c].astype(np.float64), b_HW3[..., c].astype(np.float64)
+        ma, mb = blur(a), blur(b)
+        va, vb, cov = blur(a * a) - ma ** 2, blur(b * b) - mb ** 2, blur(a * b) - ma * mb
+        vals.append(((2 * ma * mb + C1) * (2 * cov + C2) / ((ma ** 2 + mb ** 2 + C1) * (va + vb + C2))).mean())
+    return float(np.mean(vals))
+
+
+def test_metrics_match_references():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(size=(40, 50, 3)).astype(np.float32)
+    b = np.clip(a + rng.normal(scale=0.1, size=a.shape), 0, 1).astype(np.float32)
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    assert psnr(ta, tb) == pytest.approx(-10 * math.log10(np.mean((a.astype(np.float64) - b) ** 2)), rel=1e-6)
+    assert ssim(ta, tb) == pytest.approx(ssim_reference(a, b), abs=1e-4)
+    assert ssim(ta, ta) == pytest.approx(1.0, abs=1e-6) and psnr(ta, ta) == float("inf")
+
+
+def _gaussians(means):
+    n = len(means)
+    return Gaussians(torch.tensor(means, dtype=torch.float32), torch.tensor([[1.0, 0, 0, 0]] * n),
+                     torch.full((n, 3), 0.05), torch.full((n,), 0.8), torch.full((n, 1, 3), 0.5))
+
+
+def test_degenerate_inputs_render_without_crashing():
+    K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 11.5], [0, 0, 1]])
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    empty = render(_gaussians(np.zeros((0, 3))), torch.eye(4), K, 32, 24, background_3=bg)
+    assert empty.n_visible == 0 and torch.allclose(empty.image_HW3, bg.expand(24, 32, 3))
+    good = _gaussians([[0.0, 0.0, 3.0]])
+    bad = _gaussians([[0.0, 0.0, 3.0], [0.0, 0.0, -3.0], [float("nan"), 0.0, 3.0]])  # + behind camera + NaN
+    bad.means_N3.requires_grad_(True)
+    a = render(good, torch.eye(4), K, 32, 24, background_3=bg)
+    b = render(bad, torch.eye(4), K, 32, 24, background_3=bg)
+    assert b.n_visible == 1
+    torch.testing.assert_close(a.image_HW3, b.image_HW3)
+    b.image_HW3.sum().backward()
+    assert torch.isfinite(bad.means_N3.grad).all() and bad.means_N3.grad[0].abs().sum() > 0
+
+
+def test_head_gradients_flow_and_training_lowers_the_loss(tiny_map, tiny_scene):
+    from mace_engine.data import load_capture
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.model.mapfile import load_map
+    from mace_engine.splat.head import GaussianHead, GaussianHeadConfig
+    from mace_engine.splat.train import SplatConfig, render_view, splat_loss, train_gaussian_head, view_gaussians
+    from mace_engine.splat.views import make_view
+
+    m = load_map(tiny_map)
+    loc = Localizer(m, encoder_from_info(m.encoder))
+    frames = load_capture(tiny_scene).split("train")
+    views = [make_view(loc, f) for f in frames[:: len(frames) // 3][:3]]
+    v = views[0]
+    torch.manual_seed(0)
+    head = GaussianHead(GaussianHeadConfig(in_channels=v.feats_Chw.shape[0]))
+    torch.nn.init.normal_(head.out.weight, std=1e-3)  # the zero-initialised output layer passes no gradient back
+    g = view_gaussians(head, v)
+    assert g.means_N3.shape == (v.size[0] * v.size[1], 3)
+    loss = splat_loss(render_view(g, v).image_HW3, v.image_3HW.permute(1, 2, 0), 0.2)
+    loss.backward()
+    for name, p in head.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    head = GaussianHead(GaussianHeadConfig(in_channels=v.feats_Chw.shape[0]))
+
+    def mean_loss():
+        with torch.no_grad():
+            return float(np.mean([splat_loss(render_view(view_gaussians(head, w), w).image_HW3,
+                                             w.image_3HW.permute(1, 2, 0), 0.2) for w in views]))
+
+    before = mean_loss()
+    hist = train_gaussian_head(head, views, SplatConfig(minutes=10, max_steps=25))
+    assert len(hist) == 25
+    assert mean_loss() < 0.9 * before
+
+
+def test_splat_cli_writes_everything(tiny_map, tiny_scene, tmp_path):
+    out = tmp_path / "splats"
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "splat", str(tiny_map), str(tiny_scene),
+                        "-o", str(out), "--minutes", "0.25", "--views", "6", "--eval-views", "2"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert {"input_view", "heldout_view", "train_s", "n_gaussians"} <= set(m)
+    assert m["input_view"]["psnr"] > 15 and 0 < m["heldout_view"]["ssim"] <= 1
+    merged, _ = read_splats(out / "merged.ply")
+    assert len(merged) == m["n_gaussians"] > 1000
+    assert len(list((out / "views").glob("*.ply"))) >= 1
+    from PIL import Image
+
+    w, h = Image.open(out / "input_view.png").size
+    assert w == 3 * 160 and h == 120
