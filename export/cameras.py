@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import rotation_error
-from export.errors import AssetError
+from .conventions import rotation_error
+from .errors import AssetError
 
 
 @dataclass

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from export import cameras as cams_mod
-from export.atomic import atomic_file
-from export.cameras import CameraRecord
-from export.conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
-from export.errors import AssetError
-from export.sh import degree_of
-from export.splats import SplatSet
+from . import cameras as cams_mod
+from .atomic import atomic_file
+from .cameras import CameraRecord
+from .conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
+from .errors import AssetError
+from .sh import degree_of
+from .splats import SplatSet
 
 EXT = "KHR_gaussian_splatting"
 COLOR_SPACE = "srgb_rec709_display"

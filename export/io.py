@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from export.cameras import CameraRecord
-from export.conventions import UP_AXES, estimate_up, y_up_rotation
-from export.errors import AssetError
-from export.splats import SplatSet
+from .cameras import CameraRecord
+from .conventions import UP_AXES, estimate_up, y_up_rotation
+from .errors import AssetError
+from .splats import SplatSet
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def resolve_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str:
 def write_splats(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), up: str = "auto",
                  full_sh: bool = False) -> str:
     """Write any format (atomically); returns the up axis used for Y-up formats."""
-    from export import gltf, ply, splat_web, usd
+    from . import gltf, ply, splat_web, usd
 
     sfx = _suffix(path)
     cameras = list(cameras)
@@ -69,7 +69,7 @@ def write_splats(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (),
 
 def read_splats(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
     """Splats (engine world) and any cameras stored with them."""
-    from export import gltf, ply, splat_web, usd
+    from . import gltf, ply, splat_web, usd
 
     path = Path(path)
     sfx = _suffix(path)

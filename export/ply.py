@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from export.atomic import atomic_file
-from export.errors import AssetError
-from export.sh import degree_of, n_coeffs
-from export.splats import SplatSet
+from .atomic import atomic_file
+from .errors import AssetError
+from .sh import degree_of, n_coeffs
+from .splats import SplatSet
 
 #: Opacities are clamped into this range before the logit (0 and 1 have none).
 OPACITY_EPS = 1e-6
@@ -61,16 +61,65 @@ def write_ply(path: Path, splats: SplatSet, full_sh: bool = False) -> None:
         rec.tofile(f)
 
 
-def read_ply(path: Path) -> SplatSet:
-    """Read an INRIA-layout PLY (any SH degree 0..3, any property order) with ``plyfile``."""
-    from plyfile import PlyData, PlyParseError
+_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
+              "char": "i1", "int8": "i1", "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+              "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"}
 
+
+def read_ply_vertices(path: Path) -> tuple[np.ndarray, list[str]]:
+    """The vertex element of a binary PLY as a structured array, and the header comments.
+
+    A small reader of its own (numpy only) so the Blender add-on needs no plyfile; the tests check our
+    files with plyfile too. Handles both endiannesses and scalar properties of any type and order."""
     path = Path(path)
-    try:
-        ply = PlyData.read(str(path))
-        v = ply["vertex"].data
-    except (OSError, PlyParseError, KeyError, ValueError) as e:
-        raise AssetError(path, f"not a readable splat PLY ({e})") from None
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise AssetError(path, "not a PLY file (no 'ply' magic)")
+        fmt, comments, elements = None, [], []
+        while True:
+            line = f.readline()
+            if not line:
+                raise AssetError(path, "PLY header has no end_header")
+            words = line.decode("ascii", "replace").split()
+            if not words:
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "comment":
+                comments.append(" ".join(words[1:]))
+            elif words[0] == "element":
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property":
+                if not elements:
+                    raise AssetError(path, "PLY property before any element")
+                if words[1] == "list" or words[1] not in _PLY_TYPES:
+                    raise AssetError(path, f"unsupported PLY property {' '.join(words[1:])!r}")
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+        order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
+        if order is None:
+            raise AssetError(path, f"PLY format {fmt!r} is not supported (binary PLY only, as 3DGS writes)")
+        offset = f.tell()
+    skip = 0
+    for name, count, props in elements:
+        dtype = np.dtype([(p, order + t) for p, t in props])
+        if name == "vertex":
+            try:
+                v = np.fromfile(path, dtype=dtype, count=count, offset=offset + skip)
+            except ValueError as e:
+                raise AssetError(path, f"PLY data unreadable ({e})") from None
+            if len(v) != count:
+                raise AssetError(path, f"PLY is truncated: {len(v)} of {count} vertices")
+            return v, comments
+        skip += dtype.itemsize * count
+    raise AssetError(path, "PLY has no vertex element")
+
+
+def read_ply(path: Path) -> SplatSet:
+    """Read an INRIA-layout PLY (any SH degree 0..3, any property order)."""
+    path = Path(path)
+    v, comments = read_ply_vertices(path)
     names = set(v.dtype.names)
     need = {"x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
             "rot_0", "rot_1", "rot_2", "rot_3"}
@@ -99,7 +148,7 @@ def read_ply(path: Path) -> SplatSet:
     rot /= np.maximum(np.linalg.norm(rot, axis=1, keepdims=True), 1e-30)
     opac = 1.0 / (1.0 + np.exp(-v["opacity"].astype(np.float64)))
     meta = {}
-    for c in ply.comments:
+    for c in comments:
         key, _, value = c.partition(" ")
         if key in ("mace_up", "mace_unit") and value:
             meta[key[5:]] = value.strip()

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from export.atomic import atomic_file
-from export.errors import AssetError
-from export.sh import rgb_to_dc
-from export.splats import SplatSet
+from .atomic import atomic_file
+from .errors import AssetError
+from .sh import rgb_to_dc
+from .splats import SplatSet
 
 _DTYPE = np.dtype([("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rot", "u1", 4)])
 

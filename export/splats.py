@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from export import sh
-from export.conventions import matrix_to_quat_wxyz, quat_multiply_wxyz
-from export.errors import AssetError
+from . import sh
+from .conventions import matrix_to_quat_wxyz, quat_multiply_wxyz
+from .errors import AssetError
 
 log = logging.getLogger(__name__)
 

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from export import cameras as cams_mod
-from export.atomic import atomic_path
-from export.cameras import CameraRecord
-from export.conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
-from export.errors import AssetError
-from export.splats import SplatSet
+from . import cameras as cams_mod
+from .atomic import atomic_path
+from .cameras import CameraRecord
+from .conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
+from .errors import AssetError
+from .splats import SplatSet
 
 SENSOR_WIDTH_MM = 36.0
 SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")

@@ -1,5 +1,4 @@
-"""View3D > Sidebar > "Localize & Splat". Today: the engine status; map, query import, splats and
-export join as the engine's commands land (issue "Blender extension")."""
+"""View3D > Sidebar > "Localize & Splat": map, query photos, splats, export."""
 import bpy
 
 
@@ -11,8 +10,29 @@ class MACE_PT_localize_splat(bpy.types.Panel):
     bl_category = "Localize & Splat"
 
     def draw(self, context):
+        props = context.scene.mace
         col = self.layout.column()
-        col.label(text="MACE engine")
+        col.label(text="Map")
+        col.prop(props, "map_path", text="")
+        col.operator("mace.show_mapping_cameras", icon="OUTLINER_OB_CAMERA")
+        col.separator()
+        col.label(text="Query photos")
+        col.prop(props, "focal")
+        col.prop(props, "intrinsics_path")
+        if props.running:
+            col.progress(factor=props.progress, text=props.status or "localizing")
+            col.operator("mace.cancel", icon="CANCEL")
+        else:
+            col.operator("mace.import_queries", icon="IMAGE_DATA")
+            if props.status:
+                col.label(text=props.status)
+            if props.rejected:
+                col.label(text=f"rejected: {props.rejected}", icon="ERROR")
+        col.separator()
+        col.label(text="Gaussian splats")
+        col.operator("mace.import_splats", icon="POINTCLOUD_DATA")
+        col.operator("mace.export", icon="EXPORT")
+        col.separator()
         col.operator("mace.check_engine", icon="CHECKMARK")
 
 

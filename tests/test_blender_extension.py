@@ -45,8 +45,13 @@ def built_zip(tmp_path_factory) -> Path:
 
 def test_package_holds_only_the_addon(built_zip):
     names = set(zipfile.ZipFile(built_zip).namelist())
-    assert {"blender_manifest.toml", "__init__.py", "mace_blender/__init__.py", "mace_blender/panel.py"} <= names
-    assert not any(n.startswith(("tests/", "mace_engine/", "export/")) for n in names)
+    assert {"blender_manifest.toml", "__init__.py", "mace_blender/__init__.py", "mace_blender/panel.py",
+            "export/io.py", "export/ply.py"} <= names
+    assert not any(n.startswith(("tests/", "mace_engine/", "scripts/", "docs/")) for n in names)
+    # every module the add-on's files import is in the package
+    py = {n for n in names if n.endswith(".py")}
+    assert {f"mace_blender/{p.name}" for p in (REPO / "mace_blender").glob("*.py")} <= py
+    assert {f"export/{p.name}" for p in (REPO / "export").glob("*.py")} <= py
 
 
 def test_installs_registers_and_checks_engine(built_zip, tmp_path):
@@ -61,3 +66,62 @@ def test_installs_registers_and_checks_engine(built_zip, tmp_path):
     assert not res["check_bad"] and res["status_bad"] == "engine not found at /no/such/python"
     assert "engine not found at /no/such/python" in res["error_reported"]
     assert not res["panel_after_disable"]
+
+
+def _scene_inputs(work: Path, tiny_scene: Path) -> None:
+    """known.ply, poses.json (one localized camera with an off-centre principal point, one rejected),
+    point.json (a world point in front of the camera), photos/ (four tiny test frames)."""
+    import shutil
+
+    import numpy as np
+
+    from export.cameras import CameraRecord
+    from export.io import write_splats
+    from export.splats import SplatSet
+
+    rng = np.random.default_rng(0)
+    n = 5000
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    write_splats(work / "known.ply", SplatSet(rng.normal(size=(n, 3)), q, rng.uniform(0.01, 0.2, (n, 3)),
+                                              rng.uniform(0.05, 0.95, n), rng.normal(size=(n, 4, 3)) * 0.3, {"up": "+z"}))
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2] = [0, -1, 0], [0, 0, -1], [1, 0, 0]  # looking along +x, z up
+    c2w[:3, 3] = [2.0, 1.0, 1.6]
+    K = np.array([[114.3, 0, 84.2], [0, 114.3, 55.1], [0, 0, 1]])
+    photos = work / "photos"
+    photos.mkdir()
+    test_rgb = sorted((tiny_scene / "test" / "rgb").iterdir())[:4]
+    for p in test_rgb:
+        shutil.copy(p, photos / p.name)
+    good = CameraRecord("q_good.png", K, 160, 120, c2w, inliers=123, expert=1).to_dict()
+    good["image"] = str(photos / test_rgb[0].name)
+    bad = CameraRecord("q_bad.png", K, 160, 120, None, status="not localized", inliers=4).to_dict()
+    (work / "poses.json").write_text(json.dumps({"frames": [good, bad]}))
+    (work / "point.json").write_text(json.dumps({"X": [9.0, 0.3, 2.4]}))
+
+
+def test_scene_operators_with_real_files(built_zip, tiny_map, tiny_scene, tmp_path):
+    work = tmp_path / "work"
+    work.mkdir()
+    _scene_inputs(work, tiny_scene)
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    r = subprocess.run(["timeout", "600", sys.executable, str(REPO / "tests" / "blender_scene_check.py"), str(built_zip),
+                        sys.executable, str(tiny_map), str(work)], capture_output=True, text=True, env=env, cwd=tmp_path)
+    line = next((l for l in r.stdout.splitlines() if l.startswith("@@RESULT ")), None)
+    assert line, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(line[len("@@RESULT "):])
+    assert res["splat_count"] == 5000 and res["splat_max_diff"] == 0.0  # attributes intact, exactly
+    assert res["pose_max_diff"] < 1e-5  # matrix_world == c2w (OpenCV) converted to Blender camera axes
+    assert res["pixel_diff"] < 1e-3, res  # Blender's camera projects the point where the engine does
+    assert res["rejected"] == ["q_bad.png"] and res["background"]
+    assert res["custom_props"] == {"mace_status": "localized", "mace_inliers": 123, "mace_expert": 1}
+    for fmt in ("glb", "usdz", "ply"):
+        assert res[f"export_{fmt}_diff"] < 1e-5, (fmt, res)
+    assert res["export_glb_cameras"] == 1 and res["export_usdz_cameras"] == 1
+    assert res["localize_state"] == "done" and res["queried"] == 4 and res["localize_ticks"] > 0
+    assert res["localize_progress"] == 1.0
+    assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
+    assert not res["cancel_left_output"] and res["collections_unchanged"]
+    assert res["mapping_cameras"] > 0 and res["render_written"]
+    assert (work / "scene_workbench.png").stat().st_size > 1000

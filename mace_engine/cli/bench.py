@@ -34,6 +34,14 @@ def register(sub) -> None:
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
     _outputs(lo)
     lo.set_defaults(func=run_localization)
+    sp = bsub.add_parser("splat", help="feed-forward Gaussian head vs per-scene 3DGS, same budget")
+    sp.add_argument("map", type=Path)
+    sp.add_argument("data", type=Path)
+    sp.add_argument("--minutes", type=float, default=10.0)
+    sp.add_argument("--views", type=int, default=64)
+    sp.add_argument("--figure", type=Path, default=None, help="PNG: PSNR vs training time")
+    _outputs(sp)
+    sp.set_defaults(func=run_splat)
     e = bsub.add_parser("export", help="splat format write/read speed and peak memory (PLY, GLB, USD, .splat)")
     e.add_argument("--splats", type=int, default=1_000_000)
     _outputs(e)
@@ -114,4 +122,12 @@ def run_localization(args: argparse.Namespace) -> int:
     data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations, K = {args.experts})"))
+    return 0
+
+
+def run_splat(args: argparse.Namespace) -> int:
+    from mace_engine.bench.splat_speed import COLUMNS, run_splat_bench
+
+    data = run_splat_bench(args.map, args.data, args.minutes, args.views, figure=args.figure)
+    print(write_report(data, COLUMNS, args.json, args.markdown, f"Splats: head vs per-scene 3DGS, {args.minutes} min"))
     return 0

@@ -24,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the loaded capture as JSON: format and frames (name, split, width, height, "
                         "K at the file's resolution, c2w camera-to-world in OpenCV axes)")
+    p.add_argument("--cameras", action="store_true", help="with --json on a map: include its mapping cameras")
     add_read_options(p)
     p.set_defaults(func=run)
 
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     if path.is_file() and path.suffix.lower() in SPLAT_SUFFIXES:
         return _splat_info(path, args.json)
     if path.is_file():
-        return _map_info(path, args.json)
+        return _map_info(path, args.json, args.cameras)
     if not path.is_dir():
         raise MaceError(f"{path}: not a dataset folder" + ("" if path.exists() else " (it does not exist)"))
     capture = load_capture(path, read_options(args), fmt=args.data_format, require_splits=())
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def map_summary(path: Path) -> dict:
+def map_summary(path: Path, cameras: bool = False) -> dict:
     from mace_engine.model.mapfile import load_map
 
     m = load_map(path)
@@ -58,11 +59,12 @@ def map_summary(path: Path) -> dict:
             "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
             "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None, "mapping_cameras": len(cams),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
-            "mapping_s": m.stats.get("mapping_s"), "config": m.config}
+            "mapping_s": m.stats.get("mapping_s"), "config": m.config,
+            **({"mapping_cameras_list": cams} if cameras else {})}
 
 
-def _map_info(path: Path, as_json: bool) -> int:
-    s = map_summary(path)
+def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
+    s = map_summary(path, cameras)
     if as_json:
         print(json.dumps(s))
         return 0

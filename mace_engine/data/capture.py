@@ -70,13 +70,15 @@ class Frame:
 class Capture:
     """A scene capture: frames (train and test) in one world frame.
 
-    ``unit``: the world's unit, ``"m"`` where known to be metric, else ``"unknown"``.
+    ``unit``: the world's unit, ``"m"`` where known to be metric, else ``"unknown"``. ``up``: the world
+    axis that points up ("+z", "-y", ...) where the capture says so (the synthetic towns: "+z"), else None.
     """
 
     root: Path
     format: str
     frames: list[Frame]
     unit: str = "m"
+    up: str | None = None
 
     def split(self, name: str) -> list[Frame]:
         if name not in SPLITS:

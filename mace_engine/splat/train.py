@@ -65,7 +65,7 @@ def splat_loss(pred_HW3: torch.Tensor, target_HW3: torch.Tensor, lam: float) -> 
     return (1 - lam) * torch.mean((pred_HW3 - target_HW3) ** 2) + lam * dssim_loss(pred_HW3, target_HW3)
 
 
-def _lr(frac: float, cfg: SplatConfig) -> float:
+def one_cycle_lr(frac: float, cfg: SplatConfig) -> float:
     """One cycle over the time budget: linear warm-up for 20 %, cosine down to lr_start / 10."""
     if frac < 0.2:
         return cfg.lr_start + (cfg.lr_max - cfg.lr_start) * frac / 0.2
@@ -89,7 +89,7 @@ def train_gaussian_head(head: GaussianHead, views: list[SplatView], cfg: SplatCo
             if elapsed >= budget:
                 break
             for group in opt.param_groups:
-                group["lr"] = _lr(elapsed / budget, cfg)
+                group["lr"] = one_cycle_lr(elapsed / budget, cfg)
             view = views[int(torch.randint(len(views), (1,), generator=gen))]
             out = render_view(view_gaussians(head, view), view)
             target = view.image_3HW.permute(1, 2, 0)

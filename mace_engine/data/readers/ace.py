@@ -7,10 +7,13 @@ centre ((w - 1) / 2, (h - 1) / 2 in OpenCV's convention). Optional ``depth/KEY.n
 """
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
 
+from export.conventions import UP_AXES
 from mace_engine.data.capture import SPLITS, Capture, Frame
 from mace_engine.data.images import image_size
 from mace_engine.data.options import ReadOptions
@@ -77,7 +80,19 @@ def read(root: Path, options: ReadOptions = ReadOptions()) -> Capture:
                 depth_path=depth.get(key)))
     if not frames:
         raise DatasetError(root, "no images found under train/rgb or test/rgb")
-    return Capture(root=root, format=FORMAT, frames=frames, unit="m")
+    return Capture(root=root, format=FORMAT, frames=frames, unit="m", up=_recorded_up(root))
+
+
+def _recorded_up(root: Path) -> str | None:
+    """The up axis a generator recorded beside the data (the synthetic towns' ``scene.json``), if any."""
+    spec = root / "scene.json"
+    if not spec.is_file():
+        return None
+    try:
+        up = json.loads(spec.read_text()).get("up")
+    except (OSError, ValueError):
+        return None
+    return up if up in UP_AXES else None
 
 
 def write(capture: Capture, root: Path, link_images: bool = True) -> None:

@@ -1,0 +1,105 @@
+"""Headless pipeline: localize photos -> cameras + splats in a Blender scene -> PLY / GLB / USD(Z) [+ .blend].
+
+    blender -b -P export_scene.py -- --map scene.mace --images DIR --splats S.ply --out OUT \\
+        --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt]
+    python export_scene.py ...          (the same, where bpy is the installed module)
+
+Uses the add-on's own code paths (mace_blender, export/). The engine (torch) runs as a subprocess:
+--engine-python, else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
+Exit code 0 on success; otherwise 1 and one line on stderr saying why.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="export_scene.py", description=__doc__.splitlines()[0])
+    p.add_argument("--map", help=".mace map (with --images)")
+    p.add_argument("--images", help="folder of query photos to localize")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--focal", type=float, help="focal length of the photos in pixels")
+    g.add_argument("--intrinsics", help="3x3 K file (OpenCV convention)")
+    p.add_argument("--splats", help="splat file to import (.ply .glb .gltf .usd[acz] .splat)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--formats", default="ply,glb,usdz", help="comma-separated: ply,glb,gltf,usda,usdc,usdz")
+    p.add_argument("--up", default="auto", help="engine world up axis for glTF/USD (auto, +z, -y, ...)")
+    p.add_argument("--blend", help="also save the scene as this .blend")
+    p.add_argument("--engine-python", default=None)
+    return p.parse_args(argv)
+
+
+def engine_python(arg: str | None) -> str:
+    if arg:
+        return arg
+    if os.environ.get("MACE_ENGINE_PYTHON"):
+        return os.environ["MACE_ENGINE_PYTHON"]
+    venv = HERE / ".venv" / "bin" / "python"
+    return str(venv) if venv.exists() else sys.executable
+
+
+def run(args: argparse.Namespace) -> str:
+    import bpy
+
+    from export.io import read_splats, write_splats
+    from mace_blender import cameras_bpy, jobs, splats_bpy
+    from mace_blender.operators import scene_cameras, scene_splats
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    notes = []
+    if args.map or args.images:
+        if not (args.map and args.images):
+            raise SystemExit("--map and --images go together")
+        images = sorted(str(p) for p in Path(args.images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise SystemExit(f"{args.images}: no .jpg/.png photos")
+        if args.focal is None and args.intrinsics is None:
+            raise SystemExit("localizing needs --focal or --intrinsics")
+        job, poses = jobs.start_localize(engine_python(args.engine_python), args.map, images, args.focal,
+                                         args.intrinsics, str(out / "poses.json"))
+        if job.wait() != "done":
+            raise SystemExit(f"localization failed: {job.error()}")
+        recs, paths = jobs.read_localized(poses)
+        _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", paths)
+        notes.append(f"{len(recs) - len(rejected)}/{len(recs)} photos localized")
+    if args.splats:
+        s, cams = read_splats(args.splats)
+        splats_bpy.import_splats(s, Path(args.splats).stem)
+        notes.append(f"{len(s)} Gaussians")
+    s = scene_splats()
+    if s is None:
+        raise SystemExit("nothing to export: give --splats")
+    cams = scene_cameras()
+    for fmt in [f.strip().lower() for f in args.formats.split(",") if f.strip()]:
+        write_splats(out / f"scene.{fmt}", s, cams, up=args.up)
+    if args.blend:
+        bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.blend).resolve()))
+    return "; ".join(notes + [f"wrote {args.formats} to {out}"])
+
+
+def main(argv: list[str]) -> int:
+    try:
+        print(f"export_scene: {run(parse(argv))}")
+        return 0
+    except SystemExit as e:
+        if e.code in (0, None) or isinstance(e.code, int):
+            raise
+        print(f"export_scene: error: {e.code}", file=sys.stderr)
+        return 1
+    except Exception as e:  # one line, not a traceback, for pipelines
+        print(f"export_scene: error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    sys.exit(main(argv))

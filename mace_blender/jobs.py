@@ -1,0 +1,37 @@
+"""The add-on's jobs as plain functions over files and records, so tests (and export_scene.py) run them
+without Blender's event loop; operators only start them and poll."""
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+from .assets import cameras as cams_mod
+from .engine import EngineJob
+
+
+def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
+                   intrinsics: str | None = None, out: str | None = None) -> tuple[EngineJob, str]:
+    """``mace localize`` in the background; returns the job and the poses.json it will write."""
+    out = out or str(Path(tempfile.mkdtemp(prefix="mace-localize-")) / "poses.json")
+    args = ["localize", map_path, *images, "-o", out]
+    args += ["--intrinsics", intrinsics] if intrinsics else ["--focal", str(focal)]
+    return EngineJob(python, args), out
+
+
+def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str]]:
+    """Records and {name: image path} from a poses.json."""
+    recs = cams_mod.read_poses_json(Path(poses_json))
+    data = json.loads(Path(poses_json).read_text())
+    images = {r["name"]: r["image"] for r in data.get("frames", []) if r.get("image")}
+    return recs, images
+
+
+def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> list["cams_mod.CameraRecord"]:
+    """The map's mapping cameras (``mace info MAP --json --cameras``)."""
+    job = EngineJob(python, ["info", map_path, "--json", "--cameras"])
+    state = job.wait(timeout)
+    if state != "done":
+        raise RuntimeError(job.error())
+    info = next(e for e in job.events if "mapping_cameras_list" in e)
+    return [cams_mod.camera_from_dict({**c, "status": "mapping", "inliers": 0}, map_path) for c in info["mapping_cameras_list"]]

@@ -1,0 +1,111 @@
+"""Gaussian splats in Blender, with their data intact (exports read it back).
+
+The object is a mesh of N vertices at the Gaussian centres (world frame = the engine's) carrying the
+attributes Blender 5.3's native Gaussian splats use: ``scale`` (linear, FLOAT_VECTOR), ``rotation``
+(QUATERNION, w x y z), ``radiance:base`` (SH DC r g b + linear opacity, FLOAT_COLOR), ``radiance:sh_0..14``
+(higher SH coefficients, FLOAT_VECTOR), plus ``Col`` (display colour). A Geometry Nodes modifier shows it
+as points (``Density`` keeps that share of them, so millions stay interactive; ``Point Size`` in metres).
+"""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from .assets import splats as splats_mod
+
+GROUP = "MACE Splat Display"
+
+
+def _display_group() -> bpy.types.NodeTree:
+    ng = bpy.data.node_groups.get(GROUP)
+    if ng is not None:
+        return ng
+    ng = bpy.data.node_groups.new(GROUP, "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    dens = ng.interface.new_socket("Density", in_out="INPUT", socket_type="NodeSocketFloat")
+    dens.default_value, dens.min_value, dens.max_value = 1.0, 0.0, 1.0
+    size = ng.interface.new_socket("Point Size", in_out="INPUT", socket_type="NodeSocketFloat")
+    size.default_value = 0.02
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    n = ng.nodes
+    gin, gout = n.new("NodeGroupInput"), n.new("NodeGroupOutput")
+    rnd = n.new("FunctionNodeRandomValue")
+    rnd.data_type = "BOOLEAN"
+    delete = n.new("GeometryNodeDeleteGeometry")
+    inv = n.new("FunctionNodeBooleanMath")
+    inv.operation = "NOT"
+    to_pts = n.new("GeometryNodeMeshToPoints")
+    L = ng.links
+    L.new(gin.outputs["Density"], rnd.inputs["Probability"])
+    L.new(rnd.outputs[3], inv.inputs[0])  # the BOOLEAN output
+    L.new(gin.outputs["Geometry"], delete.inputs["Geometry"])
+    L.new(inv.outputs[0], delete.inputs["Selection"])
+    L.new(delete.outputs["Geometry"], to_pts.inputs["Mesh"])
+    L.new(gin.outputs["Point Size"], to_pts.inputs["Radius"])
+    L.new(to_pts.outputs["Points"], gout.inputs["Geometry"])
+    return ng
+
+
+def _set(mesh, name: str, kind: str, values: np.ndarray) -> None:
+    attr = mesh.attributes.new(name, kind, "POINT")
+    key = {"FLOAT": "value", "FLOAT_VECTOR": "vector", "FLOAT_COLOR": "color", "QUATERNION": "value"}[kind]
+    attr.data.foreach_set(key, np.ascontiguousarray(values, dtype=np.float32).reshape(-1))
+
+
+def _get(mesh, name: str, kind: str, width: int) -> np.ndarray:
+    attr = mesh.attributes[name]
+    key = {"FLOAT": "value", "FLOAT_VECTOR": "vector", "FLOAT_COLOR": "color", "QUATERNION": "value"}[kind]
+    out = np.empty(len(attr.data) * width, dtype=np.float32)
+    attr.data.foreach_get(key, out)
+    return out.reshape(-1, width) if width > 1 else out
+
+
+def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density: float | None = None) -> bpy.types.Object:
+    """A splat object in ``collection`` (default: the scene's); ``density`` defaults to showing about
+    200k points."""
+    s = s.checked(name)
+    n = len(s)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(n)
+    mesh.vertices.foreach_set("co", s.positions_N3.astype(np.float32).reshape(-1))
+    _set(mesh, "scale", "FLOAT_VECTOR", s.scales_N3)
+    _set(mesh, "rotation", "QUATERNION", s.rotations_N4)
+    _set(mesh, "radiance:base", "FLOAT_COLOR", np.concatenate([s.sh_NK3[:, 0], s.opacities_N[:, None]], axis=1))
+    for i in range(s.sh_NK3.shape[1] - 1):
+        _set(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", s.sh_NK3[:, i + 1])
+    _set(mesh, "Col", "FLOAT_COLOR", np.concatenate([s.colors_N3, np.ones((n, 1))], axis=1))
+    mesh.update()
+    obj = bpy.data.objects.new(name, mesh)
+    obj["mace_splats"] = True
+    obj["mace_sh_degree"] = s.sh_degree
+    obj["mace_up"] = s.meta.get("up") or ""
+    mod = obj.modifiers.new("Splat Display", "NODES")
+    mod.node_group = _display_group()
+    ident = {item.name: item.identifier for item in mod.node_group.interface.items_tree if item.in_out == "INPUT"}
+    mod[ident["Density"]] = float(density if density is not None else min(1.0, 200_000 / max(n, 1)))
+    mod[ident["Point Size"]] = float(np.median(s.scales_N3) * 1.5)
+    (collection or bpy.context.scene.collection).objects.link(obj)
+    return obj
+
+
+def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
+    """The splat set an object holds, in world coordinates (its own transform applied to centres and
+    rotations; scales multiplied by the object's uniform scale)."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    pos = np.empty(n * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", pos)
+    pos = pos.reshape(n, 3)
+    base = _get(mesh, "radiance:base", "FLOAT_COLOR", 4)
+    degree = int(obj.get("mace_sh_degree", 0))
+    sh = [base[:, None, :3]] + [_get(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", 3)[:, None] for i in range((degree + 1) ** 2 - 1)]
+    s = splats_mod.SplatSet(pos, _get(mesh, "rotation", "QUATERNION", 4), _get(mesh, "scale", "FLOAT_VECTOR", 3),
+                            base[:, 3], np.concatenate(sh, axis=1), {"up": obj.get("mace_up") or None})
+    M = np.array(obj.matrix_world, dtype=np.float64)
+    if not np.allclose(M, np.eye(4)):
+        sc = np.cbrt(abs(np.linalg.det(M[:3, :3])))
+        R = M[:3, :3] / sc
+        s = s.transformed(R)
+        s = splats_mod.SplatSet(s.positions_N3 * sc + M[:3, 3], s.rotations_N4, s.scales_N3 * sc, s.opacities_N,
+                                s.sh_NK3, s.meta)
+    return s.checked(obj.name)

@@ -1,0 +1,104 @@
+"""Run in a fresh Python with bpy (see test_blender_extension.py): the installed extension's code paths on
+real files. argv: zip, engine python, map, work dir (with known.ply, poses.json, photos/). Prints one JSON
+line with what it measured."""
+import json
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Vector
+
+zip_path, engine_python, map_path, work = sys.argv[1], sys.argv[2], sys.argv[3], Path(sys.argv[4])
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+base = "bl_ext.user_default.mace_localize_splat"
+prefs = bpy.context.preferences.addons[base].preferences
+prefs.engine_python = engine_python
+import importlib
+
+cameras_bpy = importlib.import_module(base + ".mace_blender.cameras_bpy")
+splats_bpy = importlib.import_module(base + ".mace_blender.splats_bpy")
+jobs = importlib.import_module(base + ".mace_blender.jobs")
+io = importlib.import_module(base + ".export.io")
+conv = importlib.import_module(base + ".export.conventions")
+out = {}
+scene = bpy.context.scene
+
+# splats: operator import, attributes intact
+t = time.perf_counter()
+assert bpy.ops.mace.import_splats(filepath=str(work / "known.ply")) == {"FINISHED"}
+out["import_s"] = time.perf_counter() - t
+obj = next(o for o in scene.objects if o.get("mace_splats"))
+s0, _ = io.read_splats(work / "known.ply")
+s1 = splats_bpy.splats_from_object(obj)
+out["splat_max_diff"] = max(float(np.abs(a - b).max()) for a, b in [(s0.positions_N3, s1.positions_N3),
+                            (s0.rotations_N4, s1.rotations_N4), (s0.scales_N3, s1.scales_N3),
+                            (s0.opacities_N, s1.opacities_N), (s0.sh_NK3, s1.sh_NK3)])
+out["splat_count"] = len(s1)
+
+# query cameras from a poses.json: pose and projection
+recs, images = jobs.read_localized(str(work / "poses.json"))
+coll, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images)
+out["rejected"] = rejected
+cam = coll.objects[0]
+rec = next(r for r in recs if r.localized)
+out["pose_max_diff"] = float(np.abs(np.array(cam.matrix_world) - rec.c2w_44 @ conv.CV_TO_GL_44).max())
+cameras_bpy.use_camera(scene, cam)
+X = np.array(json.loads((work / "point.json").read_text())["X"])
+ndc = world_to_camera_view(scene, cam, Vector(X.tolist()))
+W, H = rec.width, rec.height
+u_blender = np.array([ndc.x * W - 0.5, (1 - ndc.y) * H - 0.5])  # Blender NDC (bottom-left origin) -> OpenCV pixels
+u_engine, _ = conv.project_points(rec.K_33, rec.c2w_44, X[None])
+out["pixel_diff"] = float(np.abs(u_blender - u_engine[0]).max())
+out["custom_props"] = {k: cam[k] for k in ("mace_status", "mace_inliers", "mace_expert")}
+out["background"] = bool(cam.data.background_images) and cam.data.show_background_images
+
+# export operator -> re-read equal
+for fmt in ("glb", "usdz", "ply"):
+    path = work / f"export.{fmt}"
+    assert bpy.ops.mace.export(filepath=str(path)) == {"FINISHED"}
+    s2, cams2 = io.read_splats(path)
+    out[f"export_{fmt}_diff"] = float(np.abs(s2.positions_N3 - s0.positions_N3).max())
+    out[f"export_{fmt}_cameras"] = len(cams2)
+
+# the localization job the modal operator polls, with the real engine and map
+photos = sorted(str(p) for p in (work / "photos").iterdir())
+job, poses = jobs.start_localize(engine_python, map_path, photos, focal=114.3)
+ticks = 0
+while job.poll() == "running":
+    ticks += 1  # the "UI" keeps running while the engine works
+    time.sleep(0.05)
+out["localize_state"] = job.poll()
+out["localize_ticks"] = ticks
+out["localize_progress"] = job.fraction
+r2, _ = jobs.read_localized(poses)
+out["localized"] = sum(r.localized for r in r2)
+out["queried"] = len(r2)
+
+# cancel: the subprocess dies, no collection is added, no poses.json appears
+n_coll = len(bpy.data.collections)
+job, poses = jobs.start_localize(engine_python, map_path, photos * 20, focal=114.3)
+time.sleep(1.0)
+job.cancel()
+out["cancel_state"] = job.poll()
+out["cancel_returncode"] = job.proc.returncode
+out["cancel_left_output"] = Path(poses).exists()
+out["collections_unchanged"] = len(bpy.data.collections) == n_coll
+
+# mapping cameras operator
+scene.mace.map_path = map_path
+assert bpy.ops.mace.show_mapping_cameras() == {"FINISHED"}
+out["mapping_cameras"] = len(bpy.data.collections["MACE mapping cameras"].objects)
+
+# a Workbench picture of the scene for a person to look at
+scene.render.engine = "BLENDER_WORKBENCH"
+scene.render.resolution_percentage = 100
+scene.render.filepath = str(work / "scene_workbench.png")
+bpy.ops.render.render(write_still=True)
+out["render_written"] = (work / "scene_workbench.png").exists()
+bpy.ops.wm.save_as_mainfile(filepath=str(work / "scene.blend"))
+bpy.ops.preferences.addon_disable(module=base)
+print("@@RESULT " + json.dumps(out))
