@@ -37,30 +37,48 @@ def _sh_attr(l: int, n: int) -> str:
 
 
 class _Packer:
-    """Appends arrays to one binary buffer, each as a bufferView + accessor."""
+    """Lays arrays out in one binary buffer (a bufferView + accessor each) without copying them: the GLB
+    writer streams them to the file, so peak memory stays near the arrays themselves."""
 
     def __init__(self, gltf):
-        self.gltf, self.chunks, self.offset = gltf, [], 0
+        self.gltf, self.parts, self.offset = gltf, [], 0
 
     def add(self, a: np.ndarray, kind: str, component: int = _FLOAT, normalized: bool = False,
             minmax: bool = False) -> int:
         import pygltflib as g
 
-        data = np.ascontiguousarray(a).tobytes()
-        self.gltf.bufferViews.append(g.BufferView(buffer=0, byteOffset=self.offset, byteLength=len(data),
+        a = np.ascontiguousarray(a)
+        self.gltf.bufferViews.append(g.BufferView(buffer=0, byteOffset=self.offset, byteLength=a.nbytes,
                                                   target=_ARRAY_BUFFER))
         acc = g.Accessor(bufferView=len(self.gltf.bufferViews) - 1, componentType=component, count=len(a), type=kind,
                          normalized=normalized or None)
         if minmax:
             acc.min, acc.max = a.min(axis=0).tolist(), a.max(axis=0).tolist()
         self.gltf.accessors.append(acc)
-        pad = (-len(data)) % 4
-        self.chunks += [data, b"\0" * pad]
-        self.offset += len(data) + pad
+        pad = (-a.nbytes) % 4
+        self.parts.append((a, pad))
+        self.offset += a.nbytes + pad
         return len(self.gltf.accessors) - 1
 
+    def write_to(self, f) -> None:
+        for a, pad in self.parts:
+            f.write(memoryview(a).cast("B"))
+            f.write(b"\0" * pad)
+
     def blob(self) -> bytes:
-        return b"".join(self.chunks)
+        return b"".join(a.tobytes() + b"\0" * pad for a, pad in self.parts)
+
+
+def _write_glb(f, gltf, pk: _Packer) -> None:
+    """GLB 2.0: 12-byte header, JSON chunk (space-padded), BIN chunk (zero-padded), streamed."""
+    js = gltf.gltf_to_json().encode()
+    js += b" " * ((-len(js)) % 4)
+    bin_len = pk.offset
+    total = 12 + 8 + len(js) + 8 + bin_len
+    f.write(b"glTF" + (2).to_bytes(4, "little") + total.to_bytes(4, "little"))
+    f.write(len(js).to_bytes(4, "little") + b"JSON" + js)
+    f.write(bin_len.to_bytes(4, "little") + b"BIN\0")
+    pk.write_to(f)
 
 
 def _camera_node(g, gltf, cam: CameraRecord, R_33: np.ndarray):
@@ -105,16 +123,15 @@ def write_gltf(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), R
         gltf.nodes.append(g.Node(name="cameras", children=list(range(2, 2 + len(cam_nodes)))))
         gltf.nodes += cam_nodes
         gltf.scenes[0].nodes.append(1)
-    blob = pk.blob()
-    gltf.buffers.append(g.Buffer(byteLength=len(blob)))
-    gltf.set_binary_blob(blob)
+    gltf.buffers.append(g.Buffer(byteLength=pk.offset))
     if path.suffix.lower() == ".glb":
-        data = b"".join(gltf.save_to_bytes())
-    else:
-        gltf.convert_buffers(g.BufferFormat.DATAURI)
-        data = gltf.gltf_to_json().encode()
+        with atomic_file(path, "wb") as f:
+            _write_glb(f, gltf, pk)
+        return
+    gltf.set_binary_blob(pk.blob())
+    gltf.convert_buffers(g.BufferFormat.DATAURI)
     with atomic_file(path, "wb") as f:
-        f.write(data)
+        f.write(gltf.gltf_to_json().encode())
 
 
 def _accessor_array(gltf, blob: bytes, index: int) -> np.ndarray:

@@ -125,3 +125,28 @@ def test_scene_operators_with_real_files(built_zip, tiny_map, tiny_scene, tmp_pa
     assert not res["cancel_left_output"] and res["collections_unchanged"]
     assert res["mapping_cameras"] > 0 and res["render_written"]
     assert (work / "scene_workbench.png").stat().st_size > 1000
+
+
+def test_export_scene_headless(tiny_map, tiny_scene, tmp_path):
+    work = tmp_path / "in"
+    work.mkdir()
+    _scene_inputs(work, tiny_scene)
+    out = tmp_path / "out"
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "MACE_ENGINE_PYTHON": sys.executable}
+    cmd = ["timeout", "600", sys.executable, str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
+           str(work / "photos"), "--focal", "114.3", "--splats", str(work / "known.ply"), "--out", str(out),
+           "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend")]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "photos localized" in r.stdout and "5000 Gaussians" in r.stdout
+    from export.io import read_splats
+
+    poses = json.loads((out / "poses.json").read_text())["frames"]
+    n_loc = sum(f["localized"] for f in poses)
+    for fmt in ("ply", "glb", "usdz"):
+        s, cams = read_splats(out / f"scene.{fmt}")
+        assert len(s) == 5000 and (fmt == "ply" or len(cams) == n_loc)
+    assert (out / "scene.blend").stat().st_size > 10_000
+    bad = subprocess.run([sys.executable, str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"

@@ -34,14 +34,26 @@ def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):
     assert set(data["summary"]) >= EVAL_SUMMARY_KEYS
     assert all(set(f) >= EVAL_FRAME_KEYS for f in data["frames"])
     s = data["summary"]
-    # A short (400-iteration) run localizes most mapping frames; accuracy is the benchmark's business.
-    # Measured 79-90 % across runs (bf16 multithreaded training is not bit-reproducible): the bound
-    # leaves room for that spread and still fails a broken pipeline (0 %).
+    # A short (1000-iteration) run localizes most mapping frames; accuracy is the benchmark's business.
+    # The bound leaves room for run-to-run spread (bf16 multithreaded training is not bit-reproducible)
+    # and still fails a broken pipeline (0 %).
     assert s["pct_localized"] >= 50.0
     lines = poses.read_text().splitlines()
     assert len(lines) == s["n_frames"] and len(lines[0].split()) == 11
     ok = [f for f in data["frames"] if f["localized"]]
     assert all(f["t_err_cm"] is not None and f["inliers"] >= 50 for f in ok)
+
+
+def test_tiny_map_localizes_most_queries(tiny_map, tiny_scene, tmp_path):
+    """The query walk (1.2 m beside the mapping walk, looking 10 degrees further out) on a map trained for
+    1000 iterations at 160x120: loose bounds a random or broken map fails by far (measured at 400
+    iterations: 62 % localized, median 4.1 m / 11.8 deg; at 1500: 88 %, 1.2 m / 6.7 deg)."""
+    out = tmp_path / "eval.json"
+    r = mace("eval", str(tiny_map), str(tiny_scene), "--split", "test", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())["summary"]
+    assert s["pct_localized"] >= 50.0, s
+    assert s["median_t_cm"] < 500.0 and s["median_r_deg"] < 15.0, s
 
 
 def test_localize_photos_and_blank_image(tiny_map, tiny_scene, tmp_path):

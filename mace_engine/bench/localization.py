@@ -62,17 +62,23 @@ def _usage_ratio(frames: list[dict], K: int) -> float:
     return float(u.max() / max(u.min(), 1)) if K > 1 else 1.0
 
 
-def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None) -> dict:
+VARIANTS = ("ACE", "MACE", "MACE w/o ALF-LB", "MACE w/o decoder")
+
+
+def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
+                           variants: tuple[str, ...] = VARIANTS, keep_maps: Path | None = None) -> dict:
+    """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
     capture = load_capture(data)
-    variants = [("ACE", dataclasses.replace(cfg, experts=1)),
-                ("MACE", dataclasses.replace(cfg, experts=experts)),
-                ("MACE w/o ALF-LB", dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False))),
-                ("MACE w/o decoder", dataclasses.replace(cfg, experts=experts, decoder_centres=1))]
+    configs = {"ACE": dataclasses.replace(cfg, experts=1),
+               "MACE": dataclasses.replace(cfg, experts=experts),
+               "MACE w/o ALF-LB": dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False)),
+               "MACE w/o decoder": dataclasses.replace(cfg, experts=experts, decoder_centres=1)}
     rows, maps, results = [], {}, {}
     encoder = make_encoder(cfg.encoder)
-    for name, mcfg in variants:
+    for name in variants:
+        mcfg = configs[name]
         with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "scene.mace"
+            path = (keep_maps / f"{name.replace(' ', '_').replace('/', '')}.mace") if keep_maps else Path(tmp) / "scene.mace"
             m = build_map(capture, mcfg, path)
             map_mb = path.stat().st_size / 1e6
         maps[name] = m
@@ -90,11 +96,12 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                          "usage_max_over_min": _usage_ratio(res["frames"], K),
                          "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if routing == "gate" else None,
                          "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")})
-    if figure is not None:
-        plot_routing(maps["MACE"], results["MACE"], results["MACE w/o ALF-LB"], capture, figure)
+    if figure is not None and "MACE" in maps:
+        plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "experts": experts,
             "short_side": maps["ACE"].short_side, "rows": rows,
+            "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate)",
                       "usage_max_over_min: queries routed to the busiest / the least used expert"]}
@@ -124,7 +131,8 @@ def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture,
     a.set_title("mapping cameras by routed expert (top view)")
     a.legend(fontsize=7, loc="best")
     width = 0.4
-    for off, (res, lab) in zip((-width / 2, width / 2), ((mace_res, "with ALF-LB"), (nobal_res, "without"))):
+    pairs = [(mace_res, "with ALF-LB")] + ([(nobal_res, "without")] if nobal_res else [])
+    for off, (res, lab) in zip((-width / 2, width / 2), pairs):
         u = np.bincount([f["expert"] for f in res["frames"]], minlength=K)
         b.bar(np.arange(K) + off, u / max(u.sum(), 1), width, label=lab)
     b.set_xticks(range(K))

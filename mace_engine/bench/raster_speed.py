@@ -54,14 +54,14 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 16) -> dict:
             "forward_s": min(fw), "backward_s": min(bw), "total_s": min(a + b for a, b in zip(fw, bw))}
 
 
-def run_raster_bench(resolutions=RESOLUTIONS, tiles=(8, 16), reps: int = 3) -> dict:
+def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4, 8, 16), reps: int = 3) -> dict:
     rows = [time_step(w, h, reps, t) for (w, h) in resolutions for t in tiles]
-    base = next((r for r in rows if (r["width"], r["height"]) == (320, 240) and r["tile"] == 16), rows[0])
+    base = next((r for r in rows if (r["width"], r["height"]) == (320, 240) and r["tile"] == 4), rows[0])
     for r in rows:
-        r["vs_320x240_t16"] = r["total_s"] / base["total_s"]
+        r["vs_320x240_t4"] = r["total_s"] / base["total_s"]
     return {"rows": rows, "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor(),
             "notes": ["one Gaussian per pixel; forward + backward of an L1 loss, best of "
                       f"{reps}; target for 320x240: <= 1.0 s"]}
 
 
-COLUMNS = ["width", "height", "gaussians", "tile", "forward_s", "backward_s", "total_s", "vs_320x240_t16"]
+COLUMNS = ["width", "height", "gaussians", "tile", "forward_s", "backward_s", "total_s", "vs_320x240_t4"]

@@ -32,6 +32,8 @@ def register(sub) -> None:
     lo.add_argument("--short-side", type=int, default=None)
     lo.add_argument("--feature-noise", type=float, default=None)
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
+    lo.add_argument("--variants", default="ACE,MACE,MACE w/o ALF-LB,MACE w/o decoder",
+                    help="comma-separated subset of the table's rows (Poker comes with MACE)")
     _outputs(lo)
     lo.set_defaults(func=run_localization)
     sp = bsub.add_parser("splat", help="feed-forward Gaussian head vs per-scene 3DGS, same budget")
@@ -48,7 +50,7 @@ def register(sub) -> None:
     e.set_defaults(func=run_export)
     r = bsub.add_parser("raster", help="CPU rasterizer forward + backward, one Gaussian per pixel")
     r.add_argument("--reps", type=int, default=3)
-    r.add_argument("--tiles", default="8,16", help="tile sizes to compare")
+    r.add_argument("--tiles", default="4,8,16", help="tile sizes to compare")
     _outputs(r)
     r.set_defaults(func=run_raster)
 
@@ -119,7 +121,8 @@ def _map_config(args: argparse.Namespace):
 def run_localization(args: argparse.Namespace) -> int:
     from mace_engine.bench.localization import COLUMNS, run_localization_bench
 
-    data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure)
+    data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure,
+                                  tuple(v.strip() for v in args.variants.split(",") if v.strip()))
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations, K = {args.experts})"))
     return 0

@@ -1,39 +1,35 @@
-"""``mace demo``: the main job on the embedded default data.
-
-At this stage: generate (or reuse) the default synthetic scene and summarise it. Mapping, localization,
-splatting and export join as they land.
-"""
+"""``mace demo [--out DIR] [--quick]``: the main job on the embedded default data (see
+:mod:`mace_engine.demo.pipeline`)."""
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 import time
 from pathlib import Path
 
-from mace_engine.atomic import atomic_file
-from mace_engine.data import load_capture
-from mace_engine.data.summary import format_summary, summarize
-from mace_engine.synth.generate import SynthConfig, generate
-
-log = logging.getLogger(__name__)
+from mace_engine.demo.pipeline import DemoConfig, run_demo
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="run the main job end to end on the default synthetic scene")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
-    p.add_argument("--quick", action="store_true", help="smoke run on the tiny scene")
+    p.add_argument("--quick", action="store_true", help="smoke run on the tiny scene (a few minutes)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
-    preset = "tiny" if args.quick else "default"
-    scene = generate(SynthConfig(preset=preset, seed=args.seed))
-    summary = summarize(load_capture(scene))
-    print(format_summary(summary))
-    with atomic_file(args.out / "scene_summary.json", "w") as f:
-        json.dump(summary, f, indent=1)
-    print(f"wrote {args.out / 'scene_summary.json'}; total {time.time() - t0:.1f} s")
+    cfg = DemoConfig.quick() if args.quick else DemoConfig()
+    cfg = DemoConfig(**{**cfg.__dict__, "seed": args.seed})
+    r = run_demo(cfg, args.out)
+    rows = {row["method"]: row for row in r["localization"]}
+    for name in ("ACE", "Poker", "MACE"):
+        if name in rows:
+            x = rows[name]
+            print(f"{name:6s} median {x['median_t_cm']:.1f} cm / {x['median_r_deg']:.2f} deg, "
+                  f"{x['pct_25cm_2deg']:.0f}% within 25 cm / 2 deg, latency {x['latency_ms_median']:.0f} ms")
+    s = r["splat"]
+    print(f"splats input-view PSNR {s['input_view']['psnr']:.2f} dB; held-out "
+          f"{s['heldout_view']['psnr']:.2f} dB" if s["heldout_view"] else "")
+    print(f"report: {args.out / 'report.md'} (and report.html); total {time.time() - t0:.0f} s")
     return 0

@@ -33,7 +33,7 @@ class RenderOutput:
 
 
 def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
-           background_3: torch.Tensor | None = None, tile: int = 16, dense: bool = False) -> RenderOutput:
+           background_3: torch.Tensor | None = None, tile: int = 4, dense: bool = False) -> RenderOutput:
     """Render with camera-to-world ``c2w_44`` (OpenCV axes) and ``K_33`` (OpenCV pixels) at width x height.
     ``dense=True`` uses the reference rasterizer (tests)."""
     dtype = g.means_N3.dtype

@@ -40,7 +40,7 @@ def bin_tiles(means2d_N2: torch.Tensor, radii_N: torch.Tensor, depths_N: torch.T
 
 
 def rasterize(means2d_N2, conics_N3, opacities_N, colors_NC, depths_N, radii_N, valid_N, height: int, width: int,
-              background_C: torch.Tensor | None = None, tile: int = 16, chunk_entries: int = 8_000_000):
+              background_C: torch.Tensor | None = None, tile: int = 4, chunk_entries: int = 8_000_000):
     """Image (H, W, C) and alpha (H, W) = 1 - final transmittance; differentiable in means2d, conics,
     opacities and colours."""
     C = colors_NC.shape[1]

@@ -27,7 +27,7 @@ class JointConfig:
     images: int = 8
     cells: int = 640
     lr_experts: float = 2e-4
-    lr_gate: float = 5e-4
+    lr_gate: float = 1e-4  # small: the soft mixture otherwise pulls routing onto a few generalist experts
     clamp_px: float = 3.0
     bf16: bool = True
     feature_noise: float = 0.0

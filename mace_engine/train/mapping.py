@@ -135,6 +135,14 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
                              replace(cfg.joint, iterations=joint_its, seed=cfg.seed, bf16=cfg.train.bf16,
                                      feature_noise=cfg.train.feature_noise), balancer, cfg.balance.tau) if joint_its else []
     stats["joint_s"] = time.perf_counter() - t
+    # The joint phase moves the experts (and can pull the soft router toward a few generalists): refit the
+    # gate to what the final experts explain best, experts frozen, with ALF-LB as before.
+    t = time.perf_counter()
+    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed + 1)
+    target = losses.argmin(dim=1)
+    gate_hist += train_gate(gate, emb, target, replace(cfg.gate, seed=cfg.seed + 1, iterations=cfg.gate.iterations // 2),
+                            balancer, cfg.balance.tau)
+    stats["gate_refit_s"] = time.perf_counter() - t
     routed, conf = gate.route(emb)
     stats["routing"] = {"target_accuracy": float((routed == target).float().mean()),
                         "cluster_accuracy": float((routed.numpy() == labels).mean()),

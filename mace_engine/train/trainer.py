@@ -27,7 +27,7 @@ class TrainConfig:
     #: Gaussian noise added to the input features, as a fraction of each channel's spread in the buffer
     #: (GLACE's feature diffusion): a head that cannot memorise exact features must map a point's
     #: features from neighbouring views to one place, which pins its depth.
-    feature_noise: float = 0.0
+    feature_noise: float = 1.0
     loss: LossConfig = field(default_factory=LossConfig)
 
 

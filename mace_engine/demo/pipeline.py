@@ -1,0 +1,113 @@
+"""The main job: synthetic scene -> ACE, MACE (and Poker) maps -> localized queries -> splats -> PLY / GLB /
+USDZ -> a .blend built through the add-on's code -> report."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from export.cameras import CameraRecord
+from export.io import read_splats, write_splats
+from mace_engine.bench.localization import run_localization_bench
+from mace_engine.data import load_capture
+from mace_engine.demo.report import write_report
+from mace_engine.encoders import encoder_from_info
+from mace_engine.localize.localizer import Localizer
+from mace_engine.model.mapfile import load_map
+from mace_engine.splat.pipeline import SplatJob, run_splat
+from mace_engine.splat.train import SplatConfig
+from mace_engine.synth.generate import SynthConfig, generate
+from mace_engine.train.mapping import MapConfig
+
+log = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    preset: str = "default"
+    experts: int = 4
+    iterations: int = 4000
+    splat_minutes: float = 10.0
+    splat_views: int = 96
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> "DemoConfig":
+        return cls(preset="tiny", experts=2, iterations=600, splat_minutes=1.0, splat_views=16)
+
+
+def localized_cameras(frames_result: list[dict], capture) -> list[CameraRecord]:
+    tests = {f.name: f for f in capture.split("test")}
+    out = []
+    for r in frames_result:
+        f = tests[r["name"]]
+        out.append(CameraRecord(Path(r["name"]).name, f.K_33, f.width, f.height,
+                                np.array(r["c2w"]) if r["localized"] else None,
+                                "localized" if r["localized"] else "not localized", r["inliers"], r["expert"]))
+    return out
+
+
+def build_blend(out: Path, map_path: Path, capture, splats_ply: Path) -> dict:
+    """``export_scene.py`` (the add-on's code paths, real bpy) in its own process: localize the query
+    photos, import cameras + splats, save the .blend."""
+    test = capture.split("test")
+    K_path = out / "blender" / "K.txt"
+    K_path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(K_path, test[0].K_33)
+    cmd = [sys.executable, str(REPO / "export_scene.py"), "--map", str(map_path), "--images",
+           str(test[0].image_path.parent), "--intrinsics", str(K_path), "--splats", str(splats_ply), "--out",
+           str(out / "blender"), "--formats", "glb", "--blend", str(out / "scene.blend"),
+           "--engine-python", sys.executable]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    return {"ok": r.returncode == 0, "message": (r.stdout.strip() or r.stderr.strip()).splitlines()[-1:]}
+
+
+def run_demo(cfg: DemoConfig, out: Path) -> dict:
+    t0 = time.time()
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    scene = generate(SynthConfig(preset=cfg.preset, seed=cfg.seed))
+    capture = load_capture(scene)
+    timings["scene_s"] = time.time() - t0
+    mcfg = MapConfig()
+    mcfg = dataclasses.replace(mcfg, seed=cfg.seed, train=dataclasses.replace(mcfg.train, iterations=cfg.iterations))
+    maps_dir = out / "maps"
+    maps_dir.mkdir(exist_ok=True)
+    t = time.time()
+    loc_table = run_localization_bench(scene, mcfg, cfg.experts, figure=out / "routing.png",
+                                       variants=("ACE", "MACE"), keep_maps=maps_dir)
+    timings["localization_s"] = time.time() - t
+    (out / "localization.json").write_text(json.dumps(loc_table, indent=1))
+    mace_map = maps_dir / "MACE.mace"
+    t = time.time()
+    m = load_map(mace_map)
+    splat_dir = out / "splats"
+    job = SplatJob(train=SplatConfig(minutes=cfg.splat_minutes, seed=cfg.seed), max_views=cfg.splat_views)
+    splat_metrics = run_splat(Localizer(m, encoder_from_info(m.encoder)), capture, splat_dir, job)
+    timings["splat_s"] = time.time() - t
+    t = time.time()
+    cams = localized_cameras(loc_table["frames"]["MACE"], capture)
+    merged, _ = read_splats(splat_dir / "merged.ply")
+    assets = {}
+    for fmt in ("ply", "glb", "usdz"):
+        path = out / "assets" / f"scene.{fmt}"
+        write_splats(path, merged, cams, up="auto")
+        assets[fmt] = {"path": str(path), "mb": path.stat().st_size / 1e6}
+    timings["export_s"] = time.time() - t
+    t = time.time()
+    blend = build_blend(out, mace_map, capture, splat_dir / "merged.ply")
+    timings["blend_s"] = time.time() - t
+    timings["total_s"] = time.time() - t0
+    result = {"preset": cfg.preset, "config": dataclasses.asdict(cfg), "localization": loc_table["rows"],
+              "splat": splat_metrics, "assets": assets, "blend": blend, "timings": timings}
+    (out / "demo.json").write_text(json.dumps(result, indent=1))
+    write_report(out, result, loc_table, capture)
+    return result
