@@ -48,7 +48,7 @@ def test_metrics_match_references():
 
 def _gaussians(means):
     n = len(means)
-    return Gaussians(torch.tensor(means, dtype=torch.float32), torch.tensor([[1.0, 0, 0, 0]] * n),
+    return Gaussians(torch.tensor(means, dtype=torch.float32).reshape(n, 3), torch.tensor([[1.0, 0, 0, 0]] * n).reshape(n, 4),
                      torch.full((n, 3), 0.05), torch.full((n,), 0.8), torch.full((n, 1, 3), 0.5))
 
 

@@ -20,16 +20,18 @@ def test_spec_is_deterministic_and_seeded():
     assert build_spec(PRESETS["default"], 0) != build_spec(PRESETS["default"], 1)
 
 
-def test_default_spec_is_a_large_town_walked_everywhere():
+def test_default_spec_is_a_large_town_walked_densely():
     spec = build_spec(PRESETS["default"], 0)
     assert min(spec["extent_m"]) >= 100
-    assert len({d["style"] for d in spec["districts"]}) >= 5
+    assert len({d["style"] for d in spec["districts"]}) == 4  # 2 x 2 districts, all different
     assert len(spec["buildings"]) > 100 and len(spec["lamps"]) > 20
     train = [f for f in spec["frames"] if f["split"] == "train"]
     test = [f for f in spec["frames"] if f["split"] == "test"]
     assert 200 <= len(train) and 50 <= len(test) and (spec["width"], spec["height"]) == (320, 240)
-    # Every district has mapping cameras within 10 m of one of its blocks.
+    # The 200 m route passes three of the four districts: each of those has mapping cameras within 10 m
+    # of one of its blocks (the fourth is scenery).
     cams = np.array([np.array(f["c2w"])[:2, 3] for f in train])
+    walked = 0
     for d in spec["districts"]:
         near = False
         for b in d["blocks"]:
@@ -37,10 +39,11 @@ def test_default_spec_is_a_large_town_walked_everywhere():
             dx = np.maximum(0, np.maximum(x0 - cams[:, 0], cams[:, 0] - x1))
             dy = np.maximum(0, np.maximum(y0 - cams[:, 1], cams[:, 1] - y1))
             near |= bool((np.hypot(dx, dy) < 10).any())
-        assert near, d["style"]
-    # Video-like mapping: consecutive frames of a pass are a few metres apart with the same heading offset.
+        walked += near
+    assert walked >= 3
+    # Video-like mapping: consecutive frames of a pass are well under a metre apart (ACE needs the overlap).
     half = cams[: len(cams) // 2]
-    assert np.median(np.linalg.norm(np.diff(half, axis=0), axis=1)) < 4.0
+    assert np.median(np.linalg.norm(np.diff(half, axis=0), axis=1)) < 0.7
     # Queries walk an offset path: none sits exactly on a mapping camera.
     qs = np.array([np.array(f["c2w"])[:3, 3] for f in test])
     d = np.linalg.norm(qs[:, None, :2] - cams[None], axis=2).min(axis=1)
