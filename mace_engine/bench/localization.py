@@ -18,6 +18,7 @@ from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.train.balance import BalanceConfig
+from mace_engine.train.buffer import to_tensor
 from mace_engine.train.mapping import MapConfig, build_map
 
 COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
@@ -50,7 +51,7 @@ def routing_accuracy(loc: Localizer, m: SceneMap, capture: Capture, frames_resul
             ok += 1
             continue
         image, K = load_frame_image(f, m.short_side)
-        feats = loc.encoder(torch.from_numpy(image).permute(2, 0, 1).float().div(255)[None])[0]
+        feats = loc.encoder(to_tensor(image)[None])[0]
         pix = cell_centers(*feats.shape[1:], loc.encoder.cell_offset_px).reshape(-1, 2).numpy()
         alt = solve_pnp(pix, loc.expert_points(feats, want).numpy(), K, image.shape[1], image.shape[0], loc.pnp)
         ok += int(row["inliers"] >= alt.inliers)

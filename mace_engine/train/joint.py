@@ -17,6 +17,7 @@ from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer
 from mace_engine.train.loss import reprojection_loss
+from mace_engine.train.trainer import feature_spread
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
               {"params": list(gate.parameters()), "lr": cfg.lr_gate}]
     opt = torch.optim.AdamW(params)
     frames_ok = torch.tensor([i for i, r in enumerate(rows_F) if len(r) > 0])
-    std_C = buf.feats_NC[:: max(1, len(buf) // 100_000)].float().std(dim=0) if cfg.feature_noise > 0 else None
+    std_C = feature_spread(buf) if cfg.feature_noise > 0 else None
     hist = []
     for e in experts:
         e.train()

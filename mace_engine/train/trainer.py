@@ -38,6 +38,13 @@ class TrainLog:
     history: list[dict] = field(default_factory=list)  # {"it", "loss", "valid", "clamp_px", "lr"}
 
 
+def feature_spread(buf: TrainingBuffer, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-channel standard deviation of the buffer's features (a subsample of at most ~100k rows), the
+    scale of the feature noise."""
+    rows = torch.arange(len(buf)) if rows is None else rows
+    return buf.feats_NC[rows[:: max(1, len(rows) // 100_000)]].float().std(dim=0)
+
+
 def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: torch.Tensor | None = None,
                task: str = "train") -> TrainLog:
     """Train ``head`` in place on buffer rows ``rows`` (default: all)."""
@@ -47,7 +54,7 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr_max, total_steps=cfg.iterations,
                                                 div_factor=cfg.lr_max / cfg.lr_start, pct_start=0.25,
                                                 cycle_momentum=False)
-    std_C = buf.feats_NC[rows[:: max(1, len(rows) // 100_000)]].float().std(dim=0) if cfg.feature_noise > 0 else None
+    std_C = feature_spread(buf, rows) if cfg.feature_noise > 0 else None
     head.train()
     out = TrainLog()
     perm = rows[torch.randperm(len(rows), generator=gen)]
