@@ -15,7 +15,10 @@ def start_localize(python: str, map_path: str, images: list[str], focal: float |
     """``mace localize`` in the background; returns the job and the poses.json it will write."""
     out = out or str(Path(tempfile.mkdtemp(prefix="mace-localize-")) / "poses.json")
     args = ["localize", map_path, *images, "-o", out]
-    args += ["--intrinsics", intrinsics] if intrinsics else ["--focal", str(focal)]
+    if intrinsics:
+        args += ["--intrinsics", intrinsics]
+    elif focal:
+        args += ["--focal", str(focal)]  # neither: the engine reads each photo's EXIF focal length
     return EngineJob(python, args), out
 
 

@@ -177,7 +177,7 @@ class MACE_OT_export(bpy.types.Operator, ExportHelper):
 class MACE_SceneProps(bpy.types.PropertyGroup):
     map_path: bpy.props.StringProperty(name="Map", subtype="FILE_PATH", description=".mace map file")
     focal: bpy.props.FloatProperty(name="Focal (px)", default=0.0, min=0.0,
-                                   description="focal length of the photos in pixels (0: use the K file)")
+                                   description="focal length of the photos in pixels (0: the K file, or each photo's EXIF)")
     intrinsics_path: bpy.props.StringProperty(name="K file", subtype="FILE_PATH",
                                               description="3x3 intrinsics file (OpenCV convention), optional")
     running: bpy.props.BoolProperty(default=False)

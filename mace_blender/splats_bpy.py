@@ -1,10 +1,13 @@
 """Gaussian splats in Blender, with their data intact (exports read it back).
 
-The object is a mesh of N vertices at the Gaussian centres (world frame = the engine's) carrying the
-attributes Blender 5.3's native Gaussian splats use: ``scale`` (linear, FLOAT_VECTOR), ``rotation``
-(QUATERNION, w x y z), ``radiance:base`` (SH DC r g b + linear opacity, FLOAT_COLOR), ``radiance:sh_0..14``
-(higher SH coefficients, FLOAT_VECTOR), plus ``Col`` (display colour). A Geometry Nodes modifier shows it
-as points (``Density`` keeps that share of them, so millions stay interactive; ``Point Size`` in metres).
+Both representations carry the attributes of Blender 5.3's native Gaussian splats, one point per Gaussian
+at its centre (world frame = the engine's): ``scale`` (linear, FLOAT_VECTOR), ``rotation`` (QUATERNION,
+w x y z), ``radiance:base`` (SH DC r g b + linear opacity, FLOAT_COLOR), ``radiance:sh_0..14`` (higher SH
+coefficients, FLOAT_VECTOR).
+- Blender >= 5.3: a POINTCLOUD with ``type = 'GAUSSIAN_SPLAT'``, which Cycles and EEVEE render as splats.
+- Older Blenders: a mesh of N vertices with the same attributes plus ``Col`` (display colour), shown by a
+  Geometry Nodes modifier as points (``Density`` keeps that share of them, so millions stay interactive;
+  ``Point Size`` in metres).
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import numpy as np
 from .assets import splats as splats_mod
 
 GROUP = "MACE Splat Display"
+NATIVE_SPLATS = bpy.app.version >= (5, 3, 0)
 
 
 def _display_group() -> bpy.types.NodeTree:
@@ -60,30 +64,50 @@ def _get(mesh, name: str, kind: str, width: int) -> np.ndarray:
     return out.reshape(-1, width) if width > 1 else out
 
 
-def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density: float | None = None) -> bpy.types.Object:
-    """A splat object in ``collection`` (default: the scene's); ``density`` defaults to showing about
-    200k points."""
+def _set_splat_attributes(data, s: "splats_mod.SplatSet") -> None:
+    _set(data, "scale", "FLOAT_VECTOR", s.scales_N3)
+    _set(data, "rotation", "QUATERNION", s.rotations_N4)
+    _set(data, "radiance:base", "FLOAT_COLOR", np.concatenate([s.sh_NK3[:, 0], s.opacities_N[:, None]], axis=1))
+    for i in range(s.sh_NK3.shape[1] - 1):
+        _set(data, f"radiance:sh_{i}", "FLOAT_VECTOR", s.sh_NK3[:, i + 1])
+
+
+def _native_data(s: "splats_mod.SplatSet", name: str):
+    pc = bpy.data.pointclouds.new(name)
+    pc.resize(len(s))
+    pc.type = "GAUSSIAN_SPLAT"
+    pc.attributes["position"].data.foreach_set("vector", s.positions_N3.astype(np.float32).reshape(-1))
+    _set_splat_attributes(pc, s)
+    return pc
+
+
+def _mesh_data(s: "splats_mod.SplatSet", name: str):
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(s))
+    mesh.vertices.foreach_set("co", s.positions_N3.astype(np.float32).reshape(-1))
+    _set_splat_attributes(mesh, s)
+    _set(mesh, "Col", "FLOAT_COLOR", np.concatenate([s.colors_N3, np.ones((len(s), 1))], axis=1))
+    mesh.update()
+    return mesh
+
+
+def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density: float | None = None,
+                  native: bool | None = None) -> bpy.types.Object:
+    """A splat object in ``collection`` (default: the scene's). ``native`` (default: Blender >= 5.3) makes
+    a GAUSSIAN_SPLAT point cloud; otherwise a mesh whose display ``density`` defaults to about 200k points."""
     s = s.checked(name)
     n = len(s)
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(n)
-    mesh.vertices.foreach_set("co", s.positions_N3.astype(np.float32).reshape(-1))
-    _set(mesh, "scale", "FLOAT_VECTOR", s.scales_N3)
-    _set(mesh, "rotation", "QUATERNION", s.rotations_N4)
-    _set(mesh, "radiance:base", "FLOAT_COLOR", np.concatenate([s.sh_NK3[:, 0], s.opacities_N[:, None]], axis=1))
-    for i in range(s.sh_NK3.shape[1] - 1):
-        _set(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", s.sh_NK3[:, i + 1])
-    _set(mesh, "Col", "FLOAT_COLOR", np.concatenate([s.colors_N3, np.ones((n, 1))], axis=1))
-    mesh.update()
-    obj = bpy.data.objects.new(name, mesh)
+    native = NATIVE_SPLATS if native is None else native
+    obj = bpy.data.objects.new(name, _native_data(s, name) if native else _mesh_data(s, name))
     obj["mace_splats"] = True
     obj["mace_sh_degree"] = s.sh_degree
     obj["mace_up"] = s.meta.get("up") or ""
-    mod = obj.modifiers.new("Splat Display", "NODES")
-    mod.node_group = _display_group()
-    ident = {item.name: item.identifier for item in mod.node_group.interface.items_tree if item.in_out == "INPUT"}
-    mod[ident["Density"]] = float(density if density is not None else min(1.0, 200_000 / max(n, 1)))
-    mod[ident["Point Size"]] = float(np.median(s.scales_N3) * 1.5)
+    if not native:
+        mod = obj.modifiers.new("Splat Display", "NODES")
+        mod.node_group = _display_group()
+        ident = {item.name: item.identifier for item in mod.node_group.interface.items_tree if item.in_out == "INPUT"}
+        mod[ident["Density"]] = float(density if density is not None else min(1.0, 200_000 / max(n, 1)))
+        mod[ident["Point Size"]] = float(np.median(s.scales_N3) * 1.5)
     (collection or bpy.context.scene.collection).objects.link(obj)
     return obj
 
@@ -91,11 +115,8 @@ def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density:
 def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
     """The splat set an object holds, in world coordinates (its own transform applied to centres and
     rotations; scales multiplied by the object's uniform scale)."""
-    mesh = obj.data
-    n = len(mesh.vertices)
-    pos = np.empty(n * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", pos)
-    pos = pos.reshape(n, 3)
+    mesh = obj.data  # a Mesh or a (GAUSSIAN_SPLAT) PointCloud: the same attributes
+    pos = _get(mesh, "position", "FLOAT_VECTOR", 3)
     base = _get(mesh, "radiance:base", "FLOAT_COLOR", 4)
     degree = int(obj.get("mace_sh_degree", 0))
     sh = [base[:, None, :3]] + [_get(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", 3)[:, None] for i in range((degree + 1) ** 2 - 1)]

@@ -40,6 +40,22 @@ case "$cmd" in
       npm install --silent --no-audit --no-fund --prefix "$root/.tools" "gltf-validator@$validator_version" >&2 \
         && touch "$root/.tools/.gltf-validator-$validator_version"
     fi
+    # The second Blender the extension is tested on: bpy 5.3.1 (native Gaussian splats) needs Python 3.13
+    # and numpy 2, so it gets its own environment, as a real Blender has its own Python. usd-core stands in
+    # for the pxr module the add-on's USD format imports (the bpy module has none; glTF needs only numpy). Without Python 3.13 the suite says so
+    # and runs the 5.0.1 half (MACE_BLENDER53_PYTHON overrides the interpreter).
+    b53=${MACE_BLENDER53_VENV:-$root/.venv-blender53}
+    py313=""
+    if command -v python3.13 >/dev/null && PYENV_VERSION=${PYENV_VERSION:-3.13.0} python3.13 -c 'import sys; sys.exit(sys.version_info[:2] != (3, 13))' 2>/dev/null; then
+      py313="env PYENV_VERSION=${PYENV_VERSION:-3.13.0} python3.13"
+    fi
+    if [ -n "$py313" ] && [ ! -f "$b53/.mace-bpy-5.3.1" ]; then
+      echo "dev.sh: setting up $b53 (bpy 5.3.1 on Python 3.13)" >&2
+      ( [ -x "$b53/bin/python" ] || $py313 -m venv "$b53" ) \
+        && "$b53/bin/python" -m pip install -q "bpy==5.3.1" "usd-core==26.11" >&2 \
+        && touch "$b53/.mace-bpy-5.3.1" || echo "dev.sh: WARNING: could not set up bpy 5.3.1 in $b53" >&2
+    fi
+    [ -f "$b53/.mace-bpy-5.3.1" ] && export MACE_BLENDER53_PYTHON=${MACE_BLENDER53_PYTHON:-$b53/bin/python}
     cd "$root" && exec "$venv/bin/python" -m pytest "$@" ;;
   mace) exec "$venv/bin/mace" "$@" ;;
   python) exec "$venv/bin/python" "$@" ;;

@@ -38,6 +38,7 @@ out["splat_max_diff"] = max(float(np.abs(a - b).max()) for a, b in [(s0.position
                             (s0.rotations_N4, s1.rotations_N4), (s0.scales_N3, s1.scales_N3),
                             (s0.opacities_N, s1.opacities_N), (s0.sh_NK3, s1.sh_NK3)])
 out["splat_count"] = len(s1)
+out["splat_data"] = [obj.type, getattr(obj.data, "type", None) if obj.type == "POINTCLOUD" else None]
 
 # query cameras from a poses.json: pose and projection
 recs, images = jobs.read_localized(str(work / "poses.json"))

@@ -8,6 +8,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mace_engine import __version__
@@ -15,28 +16,47 @@ from mace_engine import __version__
 REPO = Path(__file__).resolve().parents[1]
 
 
-def blender_ext_tool() -> Path:
+# The two Blenders the extension is tested on: bpy 5.0.1 in the engine's own environment (Python 3.11), and
+# bpy 5.3.1 (Python 3.13, numpy 2, native Gaussian splats) in its own, set up by scripts/dev.sh test.
+BLENDER53_PYTHON = os.environ.get("MACE_BLENDER53_PYTHON") or str(REPO / ".venv-blender53" / "bin" / "python")
+
+
+@pytest.fixture(scope="module", params=["5.0.1", "5.3.1"])
+def blender(request) -> dict:
+    """{"version", "python"} of a Python with that bpy, or a loud skip when this machine lacks it."""
+    python = sys.executable if request.param == "5.0.1" else BLENDER53_PYTHON
+    probe = ("import importlib.util, json, importlib.metadata as m; s = importlib.util.find_spec('bpy'); "
+             "print(json.dumps([m.version('bpy'), list(s.submodule_search_locations)]))")
     try:
-        import importlib.util
-        spec = importlib.util.find_spec("bpy")
-    except (ImportError, ValueError):
-        spec = None
-    if spec is None or not spec.submodule_search_locations:
-        pytest.skip("needs the bpy module (pip install bpy==5.0.1)")
-    base = Path(list(spec.submodule_search_locations)[0])
-    tools = sorted(base.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+        r = subprocess.run([python, "-c", probe], capture_output=True, text=True, timeout=60)
+    except OSError:
+        r = None
+    if r is None or r.returncode != 0:
+        msg = (f"bpy {request.param} NOT TESTED: no Python with it at {python} (scripts/dev.sh test builds "
+               f"{REPO / '.venv-blender53'} from Python 3.13; set MACE_BLENDER53_PYTHON)")
+        import warnings
+        warnings.warn(msg)
+        pytest.skip(msg)
+    version, (base,) = json.loads(r.stdout)
+    assert version == request.param, f"{python} has bpy {version}, expected {request.param}"
+    tools = sorted(Path(base).glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
     if not tools:
         pytest.skip(f"Blender's extension tool not found under {base}")
-    return tools[-1]
+    return {"version": version, "python": python, "tool": tools[-1]}
+
+
+def _at_least(blender: dict, *version: int) -> bool:
+    return tuple(int(v) for v in blender["version"].split(".")) >= version
 
 
 @pytest.fixture(scope="module")
-def built_zip(tmp_path_factory) -> Path:
-    tool = blender_ext_tool()
-    r = subprocess.run([sys.executable, str(tool), "validate", str(REPO)], capture_output=True, text=True, timeout=120)
+def built_zip(blender, tmp_path_factory) -> Path:
+    """Validated and built by that Blender's own extension tool, run by its own Python."""
+    tool, py = str(blender["tool"]), blender["python"]
+    r = subprocess.run([py, tool, "validate", str(REPO)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "Success" in r.stdout, r.stdout + r.stderr
     out = tmp_path_factory.mktemp("ext")
-    r = subprocess.run([sys.executable, str(tool), "build", "--source-dir", str(REPO), "--output-dir", str(out)],
+    r = subprocess.run([py, tool, "build", "--source-dir", str(REPO), "--output-dir", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     (zip_path,) = out.glob("*.zip")
@@ -54,9 +74,9 @@ def test_package_holds_only_the_addon(built_zip):
     assert {f"export/{p.name}" for p in (REPO / "export").glob("*.py")} <= py
 
 
-def test_installs_registers_and_checks_engine(built_zip, tmp_path):
+def test_installs_registers_and_checks_engine(blender, built_zip, tmp_path):
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    r = subprocess.run(["timeout", "300", sys.executable, str(REPO / "tests" / "blender_install_check.py"),
+    r = subprocess.run(["timeout", "300", blender["python"], str(REPO / "tests" / "blender_install_check.py"),
                         str(built_zip), sys.executable], capture_output=True, text=True, env=env, cwd=tmp_path)
     line = next((l for l in r.stdout.splitlines() if l.startswith("@@RESULT ")), None)
     assert line, r.stdout[-2000:] + r.stderr[-2000:]
@@ -101,17 +121,19 @@ def _scene_inputs(work: Path, tiny_scene: Path) -> None:
     (work / "point.json").write_text(json.dumps({"X": [9.0, 0.3, 2.4]}))
 
 
-def test_scene_operators_with_real_files(built_zip, tiny_map, tiny_scene, tmp_path):
+def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scene, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
     _scene_inputs(work, tiny_scene)
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    r = subprocess.run(["timeout", "600", sys.executable, str(REPO / "tests" / "blender_scene_check.py"), str(built_zip),
+    r = subprocess.run(["timeout", "600", blender["python"], str(REPO / "tests" / "blender_scene_check.py"), str(built_zip),
                         sys.executable, str(tiny_map), str(work)], capture_output=True, text=True, env=env, cwd=tmp_path)
     line = next((l for l in r.stdout.splitlines() if l.startswith("@@RESULT ")), None)
     assert line, r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(line[len("@@RESULT "):])
     assert res["splat_count"] == 5000 and res["splat_max_diff"] == 0.0  # attributes intact, exactly
+    # Blender 5.3+: a native GAUSSIAN_SPLAT point cloud; older: the mesh + Geometry Nodes display
+    assert res["splat_data"] == (["POINTCLOUD", "GAUSSIAN_SPLAT"] if _at_least(blender, 5, 3) else ["MESH", None])
     assert res["pose_max_diff"] < 1e-5  # matrix_world == c2w (OpenCV) converted to Blender camera axes
     assert res["pixel_diff"] < 1e-3, res  # Blender's camera projects the point where the engine does
     assert res["rejected"] == ["q_bad.png"] and res["background"]
@@ -127,13 +149,13 @@ def test_scene_operators_with_real_files(built_zip, tiny_map, tiny_scene, tmp_pa
     assert (work / "scene_workbench.png").stat().st_size > 1000
 
 
-def test_export_scene_headless(tiny_map, tiny_scene, tmp_path):
+def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     work = tmp_path / "in"
     work.mkdir()
     _scene_inputs(work, tiny_scene)
     out = tmp_path / "out"
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "MACE_ENGINE_PYTHON": sys.executable}
-    cmd = ["timeout", "600", sys.executable, str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
+    cmd = ["timeout", "600", blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
            str(work / "photos"), "--focal", "114.3", "--splats", str(work / "known.ply"), "--out", str(out),
            "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend")]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path)
@@ -147,6 +169,27 @@ def test_export_scene_headless(tiny_map, tiny_scene, tmp_path):
         s, cams = read_splats(out / f"scene.{fmt}")
         assert len(s) == 5000 and (fmt == "ply" or len(cams) == n_loc)
     assert (out / "scene.blend").stat().st_size > 10_000
-    bad = subprocess.run([sys.executable, str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
+    bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
     assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"
+    # `blender -b -P export_scene.py -- ARGS` hands the script Blender's own argv: only what follows `--` counts
+    bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "-b", "--", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"
+
+
+def test_native_splats_render_in_cycles(blender, built_zip, tmp_path):
+    """Blender 5.3+: the imported GAUSSIAN_SPLAT point cloud renders in Cycles where the splats are, in
+    their colour (a red splat left of centre, a green one right, on black)."""
+    if not _at_least(blender, 5, 3):
+        pytest.skip(f"bpy {blender['version']} has no native Gaussian splats (the mesh display is tested above)")
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    r = subprocess.run(["timeout", "300", blender["python"], str(REPO / "tests" / "blender_splat_render_check.py"),
+                        str(built_zip), str(tmp_path)], capture_output=True, text=True, env=env, cwd=tmp_path)
+    line = next((l for l in r.stdout.splitlines() if l.startswith("@@RESULT ")), None)
+    assert line, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(line[len("@@RESULT "):])
+    left, right, corner = (np.array(res[k]) for k in ("left", "right", "corner"))
+    assert left[0] > 0.3 and left[0] > 3 * left[1], res  # red
+    assert right[1] > 0.3 and right[1] > 3 * right[0], res  # green
+    assert corner.max() < 0.05, res  # nothing where there is no splat

@@ -71,6 +71,26 @@ def test_localize_photos_and_blank_image(tiny_map, tiny_scene, tmp_path):
     assert np.array(rows["map_0000.png"]["c2w"]).shape == (4, 4)
 
 
+def test_localize_reads_focal_from_exif(tiny_map, tiny_scene, tmp_path):
+    """Without --focal / --intrinsics each photo's EXIF gives K; a photo without it is a one-line error."""
+    spec = json.loads((tiny_scene / "scene.json").read_text())
+    f = spec["frames"][0]["K"][0][0]
+    photo = tmp_path / "map_0000.jpg"
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = round(f * np.hypot(36, 24) / np.hypot(160, 120))  # 35 mm equivalent
+    Image.open(tiny_scene / "train" / "rgb" / "map_0000.png").convert("RGB").save(photo, quality=95, exif=exif)
+    out = tmp_path / "poses.json"
+    r = mace("localize", str(tiny_map), str(photo), "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    (row,) = json.loads(out.read_text())["frames"]
+    assert abs(row["K"][0][0] - f) < 0.02 * f and row["K"][0][2] == 79.5  # rounding of the 35 mm focal
+    plain = tmp_path / "plain.png"
+    Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(plain)
+    r = mace("localize", str(tiny_map), str(plain), "-o", str(tmp_path / "p2.json"))
+    assert r.returncode == 2 and "plain.png: no focal length in its EXIF" in r.stderr
+    assert not (tmp_path / "p2.json").exists()
+
+
 def test_progress_json_lines(tiny_map, tiny_scene, tmp_path):
     photo = tiny_scene / "test" / "rgb" / "query_0000.png"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "json", "localize", str(tiny_map), str(photo),

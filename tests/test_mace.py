@@ -61,6 +61,22 @@ def test_alf_lb_moves_bias_toward_balance():
             assert torch.all(bias == 0) and share_0 > 0.95
 
 
+def test_hard_mixture_runs_one_expert_and_trains_the_gate():
+    from mace_engine.train.joint import mixture_weights
+
+    logits = torch.tensor([[0.2, 1.5, -0.3], [2.0, 0.1, 0.0]], requires_grad=True)
+    alpha = torch.softmax(logits, dim=1)
+    mix = mixture_weights(alpha, hard=True)
+    assert torch.equal(mix.detach(), torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]))
+    preds = torch.randn(3, 2, 3, requires_grad=True)  # (K, B, 3): expert k's point for image b
+    y = torch.einsum("bk,kbc->bc", mix, preds)
+    assert torch.allclose(y, torch.stack([preds[1, 0], preds[0, 1]]))  # exactly the selected expert
+    y.square().sum().backward()
+    assert preds.grad[2].abs().sum() == 0 and preds.grad[0, 0].abs().sum() == 0  # unselected experts: no gradient
+    assert logits.grad.abs().sum() > 0  # the gate still learns through the soft weights
+    assert torch.equal(mixture_weights(alpha, hard=False), alpha)
+
+
 def test_gate_state_dict_describes_itself():
     g = Gate(GateConfig(channels=64, experts=3, hidden=32))
     g.bias_K += torch.tensor([0.1, -0.2, 0.1])

@@ -29,7 +29,7 @@ q = rng.normal(size=(n, 4)).astype(np.float32); q /= np.linalg.norm(q, axis=1, k
 s = SplatSet(rng.normal(size=(n, 3)).astype(np.float32), q, rng.uniform(0.01, 0.5, (n, 3)).astype(np.float32),
              rng.uniform(0.01, 0.99, n).astype(np.float32), rng.normal(size=(n, 1, 3)).astype(np.float32))
 raw = sum(a.nbytes for a in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3))
-import export.gltf, export.usd, export.ply, pxr.Usd, pygltflib, plyfile  # imports outside the timing
+import export.gltf, export.usd, export.ply, pxr.Usd, plyfile  # imports outside the timing
 base = rss_kb("VmRSS")
 open("/proc/self/clear_refs", "w").write("5")
 t = time.perf_counter(); write_splats(out, s, up="+z"); t_write = time.perf_counter() - t

@@ -69,6 +69,8 @@ VARIANTS = ("ACE", "MACE", "MACE w/o ALF-LB", "MACE w/o decoder")
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
                            variants: tuple[str, ...] = VARIANTS, keep_maps: Path | None = None) -> dict:
     """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
+    if keep_maps is not None:
+        keep_maps.mkdir(parents=True, exist_ok=True)
     capture = load_capture(data)
     configs = {"ACE": dataclasses.replace(cfg, experts=1),
                "MACE": dataclasses.replace(cfg, experts=experts),

@@ -34,6 +34,7 @@ def register(sub) -> None:
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
     lo.add_argument("--variants", default="ACE,MACE,MACE w/o ALF-LB,MACE w/o decoder",
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
+    lo.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the map files in (ACE.mace, MACE.mace, ...)")
     _outputs(lo)
     lo.set_defaults(func=run_localization)
     sp = bsub.add_parser("splat", help="feed-forward Gaussian head vs per-scene 3DGS, same budget")
@@ -122,7 +123,7 @@ def run_localization(args: argparse.Namespace) -> int:
     from mace_engine.bench.localization import COLUMNS, run_localization_bench
 
     data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure,
-                                  tuple(v.strip() for v in args.variants.split(",") if v.strip()))
+                                  tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations, K = {args.experts})"))
     return 0

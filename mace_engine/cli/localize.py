@@ -10,6 +10,7 @@ import numpy as np
 from mace_engine.atomic import atomic_file
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import Frame
+from mace_engine.data.exif import exif_focal_px
 from mace_engine.data.images import image_size, load_frame_image
 from mace_engine.data.readers.textfiles import read_matrix
 from mace_engine.errors import MaceError
@@ -21,9 +22,10 @@ def register(sub) -> None:
                        description="Localize photos; writes camera-to-world poses (OpenCV axes), inliers, status.")
     p.add_argument("map", type=Path)
     p.add_argument("images", type=Path, nargs="+")
-    g = p.add_mutually_exclusive_group(required=True)
+    g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=Path, help="3x3 K file (OpenCV convention, at the photos' resolution)")
     g.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
+    # neither: each photo's EXIF focal length (see mace_engine/data/exif.py); a photo without it is an error
     p.add_argument("-o", "--out", type=Path, required=True, help="poses.json")
     add_pnp_options(p)
     p.set_defaults(func=run)
@@ -32,12 +34,17 @@ def register(sub) -> None:
 def intrinsics_for(path: Path, args: argparse.Namespace) -> tuple[np.ndarray, int, int]:
     w, h = image_size(path)
     if args.intrinsics:
-        K = read_matrix(args.intrinsics, (3, 3))
-    else:
+        return read_matrix(args.intrinsics, (3, 3)), w, h
+    if args.focal is not None:
         if args.focal <= 0:
             raise MaceError(f"--focal must be positive, got {args.focal}")
-        K = np.array([[args.focal, 0, (w - 1) / 2], [0, args.focal, (h - 1) / 2], [0, 0, 1]])
-    return K, w, h
+        f = args.focal
+    else:
+        found = exif_focal_px(path)
+        if found is None:
+            raise MaceError(f"{path}: no focal length in its EXIF; give --focal PIXELS or --intrinsics K.txt")
+        f = found[0]
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), w, h
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
 from mace_engine.splat.pipeline import SplatJob, run_splat
 from mace_engine.splat.train import SplatConfig
+from mace_engine.train.trainer import TrainConfig
 from mace_engine.synth.generate import SynthConfig, generate
 from mace_engine.train.mapping import MapConfig
 
@@ -34,7 +35,7 @@ REPO = Path(__file__).resolve().parents[2]
 class DemoConfig:
     preset: str = "default"
     experts: int = 4
-    iterations: int = 4000
+    iterations: int = TrainConfig().iterations
     splat_minutes: float = 10.0
     splat_views: int = 96
     seed: int = 0

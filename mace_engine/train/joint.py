@@ -27,12 +27,25 @@ class JointConfig:
     iterations: int = 200
     images: int = 8
     cells: int = 640
-    lr_experts: float = 2e-4
+    # Small: the experts are already fitted and the phase should mostly teach the gate. Default town, K=4,
+    # gate-routed median query error: 2e-4 -> 18.6 m (one region's expert 2.5 m -> 12.4 m), 2e-5 -> 5.0 m,
+    # no joint phase -> 8.8 m (routing 93 % vs 94 % of training images to their best expert).
+    lr_experts: float = 2e-5
     lr_gate: float = 1e-4  # small: the soft mixture otherwise pulls routing onto a few generalist experts
     clamp_px: float = 3.0
     bf16: bool = True
     feature_noise: float = 0.0
+    hard: bool = True
     seed: int = 0
+
+
+def mixture_weights(alpha_BK: torch.Tensor, hard: bool) -> torch.Tensor:
+    """The weights the prediction mixes experts with: ``alpha_BK`` itself, or (``hard``) the one-hot of its
+    argmax in the forward pass with alpha's gradient (straight-through)."""
+    if not hard:
+        return alpha_BK
+    one_hot = torch.nn.functional.one_hot(alpha_BK.argmax(dim=1), alpha_BK.shape[1]).to(alpha_BK.dtype)
+    return one_hot - alpha_BK.detach() + alpha_BK
 
 
 def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_F2C: torch.Tensor,
@@ -52,7 +65,7 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
             img = frames_ok[torch.randint(len(frames_ok), (cfg.images,), generator=gen)]
             rows = torch.cat([rows_F[i][torch.randint(len(rows_F[i]), (cfg.cells,), generator=gen)] for i in img.tolist()])
             alpha_BK = gumbel_weights(gate(emb_F2C[img]), gate.bias_K, tau, gen)
-            alpha_NK = alpha_BK.repeat_interleave(cfg.cells, dim=0)
+            alpha_NK = mixture_weights(alpha_BK, cfg.hard).repeat_interleave(cfg.cells, dim=0)
             feats = buf.feats_NC[rows].float()
             if std_C is not None:
                 feats = feats + cfg.feature_noise * std_C * torch.randn(feats.shape, generator=gen)
