@@ -45,7 +45,7 @@ def test_load_frame_image_portrait(tmp_path):
     assert np.allclose(K2, scale_intrinsics(K, (54, 96), (27, 48)))
 
 
-def _jpeg_with_exif(path, size, **tags):
+def _jpeg_with_exif(path, size, tags: dict):
     exif = Image.Exif()
     ifd = exif.get_ifd(0x8769)
     ifd.update(tags)
@@ -56,7 +56,7 @@ def test_exif_focal_from_35mm_equivalent(tmp_path):
     from mace_engine.data.exif import exif_focal_px
 
     path = tmp_path / "phone.jpg"
-    _jpeg_with_exif(path, (400, 300), **{0xA405: 26})  # 26 mm equivalent: diagonal field of view
+    _jpeg_with_exif(path, (400, 300), {0xA405: 26})  # 26 mm equivalent: diagonal field of view
     f, source = exif_focal_px(path)
     assert source == "FocalLengthIn35mmFilm"
     assert abs(f - 26 * 500 / np.hypot(36, 24)) < 1e-9  # the 400 x 300 diagonal is 500 px
@@ -67,7 +67,7 @@ def test_exif_focal_from_focal_plane_resolution(tmp_path):
 
     path = tmp_path / "camera.jpg"
     # 4.2 mm lens, 1000 px per cm on a sensor recorded 4000 px wide; the file was resized to 400 px.
-    _jpeg_with_exif(path, (400, 300), **{0x920A: 4.2, 0xA20E: 1000.0, 0xA210: 3, 0xA002: 4000, 0xA405: 99})
+    _jpeg_with_exif(path, (400, 300), {0x920A: 4.2, 0xA20E: 1000.0, 0xA210: 3, 0xA002: 4000, 0xA405: 99})
     f, source = exif_focal_px(path)
     assert source.startswith("FocalLength + ")
     assert abs(f - 4.2 * 100 * 0.1) < 1e-9  # 100 px/mm on the sensor, a tenth of it in the file
