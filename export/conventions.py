@@ -94,6 +94,12 @@ def matrix_to_quat_wxyz(R_33: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def centred_intrinsics(f: float, width: int, height: int) -> np.ndarray:
+    """Pinhole K with focal ``f`` px and the principal point at the image centre, (w - 1) / 2, (h - 1) / 2
+    (OpenCV pixel convention: pixel centres at integers)."""
+    return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=np.float64)
+
+
 def project_points(K_33: np.ndarray, c2w_44: np.ndarray, points_N3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points -> (pixels_N2 in OpenCV pixel convention, depth_N = camera-frame z)."""
     w2c_44 = invert_rigid(c2w_44)

@@ -22,7 +22,7 @@ import numpy as np
 from . import cameras as cams_mod
 from .atomic import atomic_file
 from .cameras import CameraRecord
-from .conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
+from .conventions import CV_TO_GL_44, centred_intrinsics, wxyz_to_xyzw, xyzw_to_wxyz
 from .errors import AssetError
 from .sh import degree_of
 from .splats import SplatSet
@@ -228,7 +228,7 @@ def read_gltf(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
             h = int(e.get("height", 1000))
             f = h / (2 * math.tan(p["yfov"] / 2))
             w = int(round(h * (p.get("aspectRatio") or 1.0)))
-            K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+            K = centred_intrinsics(f, w, h)
         name = node.get("name") or f"camera_{node['camera']}"
         d = {"name": name, "K": K.tolist(), "width": e.get("width", int(round(2 * K[0, 2] + 1))),
              "height": e.get("height", int(round(2 * K[1, 2] + 1))), "c2w": (M @ CV_TO_GL_44).tolist(),

@@ -20,7 +20,7 @@ import numpy as np
 from . import cameras as cams_mod
 from .atomic import atomic_path
 from .cameras import CameraRecord
-from .conventions import CV_TO_GL_44, wxyz_to_xyzw, xyzw_to_wxyz
+from .conventions import CV_TO_GL_44, centred_intrinsics, wxyz_to_xyzw, xyzw_to_wxyz
 from .errors import AssetError
 from .splats import SplatSet
 
@@ -164,7 +164,7 @@ def read_usd(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
             px_mm = gc.horizontalAperture / w
             h = int(round(gc.verticalAperture / px_mm))
             f = gc.focalLength / px_mm
-            K, size = [f, 0, (w - 1) / 2, 0, f, (h - 1) / 2, 0, 0, 1], [w, h]
+            K, size = centred_intrinsics(f, w, h).ravel().tolist(), [w, h]
         d = {"name": prim.GetCustomDataByKey("mace:name") or prim.GetName(), "K": list(K), "width": size[0],
              "height": size[1], "c2w": (M @ CV_TO_GL_44).tolist(), "status": prim.GetCustomDataByKey("mace:status") or "localized",
              "inliers": prim.GetCustomDataByKey("mace:inliers") or 0, "expert": prim.GetCustomDataByKey("mace:expert")}

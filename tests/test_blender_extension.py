@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -34,7 +35,6 @@ def blender(request) -> dict:
     if r is None or r.returncode != 0:
         msg = (f"bpy {request.param} NOT TESTED: no Python with it at {python} (scripts/dev.sh test builds "
                f"{REPO / '.venv-blender53'} from Python 3.13; set MACE_BLENDER53_PYTHON)")
-        import warnings
         warnings.warn(msg)
         pytest.skip(msg)
     version, (base,) = json.loads(r.stdout)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.conventions import centred_intrinsics
 from mace_engine.atomic import atomic_file
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import Frame
@@ -44,7 +45,7 @@ def intrinsics_for(path: Path, args: argparse.Namespace) -> tuple[np.ndarray, in
         if found is None:
             raise MaceError(f"{path}: no focal length in its EXIF; give --focal PIXELS or --intrinsics K.txt")
         f = found[0]
-    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]), w, h
+    return centred_intrinsics(f, w, h), w, h
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@ import numpy as np
 
 from export.cameras import CameraRecord
 from export.io import read_splats, write_splats
+from mace_engine.atomic import atomic_file
 from mace_engine.bench.localization import run_localization_bench
 from mace_engine.data import load_capture
 from mace_engine.demo.report import write_report
@@ -23,9 +24,9 @@ from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
 from mace_engine.splat.pipeline import SplatJob, run_splat
 from mace_engine.splat.train import SplatConfig
-from mace_engine.train.trainer import TrainConfig
 from mace_engine.synth.generate import SynthConfig, generate
 from mace_engine.train.mapping import MapConfig
+from mace_engine.train.trainer import TrainConfig
 
 log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[2]
@@ -71,6 +72,11 @@ def build_blend(out: Path, map_path: Path, capture, splats_ply: Path) -> dict:
     return {"ok": r.returncode == 0, "message": (r.stdout.strip() or r.stderr.strip()).splitlines()[-1:]}
 
 
+def _write_json(path: Path, data: dict) -> None:
+    with atomic_file(path, "w") as f:  # an interrupted run leaves the previous file intact
+        json.dump(data, f, indent=1)
+
+
 def run_demo(cfg: DemoConfig, out: Path) -> dict:
     t0 = time.time()
     out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +92,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     loc_table = run_localization_bench(scene, mcfg, cfg.experts, figure=out / "routing.png",
                                        variants=("ACE", "MACE"), keep_maps=maps_dir)
     timings["localization_s"] = time.time() - t
-    (out / "localization.json").write_text(json.dumps(loc_table, indent=1))
+    _write_json(out / "localization.json", loc_table)
     mace_map = maps_dir / "MACE.mace"
     t = time.time()
     m = load_map(mace_map)
@@ -109,6 +115,6 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     timings["total_s"] = time.time() - t0
     result = {"preset": cfg.preset, "config": dataclasses.asdict(cfg), "localization": loc_table["rows"],
               "splat": splat_metrics, "assets": assets, "blend": blend, "timings": timings}
-    (out / "demo.json").write_text(json.dumps(result, indent=1))
+    _write_json(out / "demo.json", result)
     write_report(out, result, loc_table, capture)
     return result

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import UP_AXES
+from export.conventions import UP_AXES, centred_intrinsics
 from mace_engine.data.capture import SPLITS, Capture, Frame
 from mace_engine.data.images import image_size
 from mace_engine.data.options import ReadOptions
@@ -51,7 +51,7 @@ def _intrinsics(path: Path, width: int, height: int) -> np.ndarray:
     values = read_matrix(path)
     if values.size == 1:
         f = float(values[0])
-        return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+        return centred_intrinsics(f, width, height)
     if values.size == 9:
         return values.reshape(3, 3)
     raise DatasetError(path, f"calibration must be one focal length or a 3x3 K, found {values.size} numbers")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rigid_from_Rt
+from export.conventions import centred_intrinsics, matrix_to_quat_wxyz, quat_wxyz_to_matrix, rigid_from_Rt
 from mace_engine.data.capture import Capture, Frame
 from mace_engine.data.images import image_size
 from mace_engine.data.options import ReadOptions
@@ -76,7 +76,7 @@ def read(root: Path, options: ReadOptions = ReadOptions()) -> Capture:
             image_path = resolve_inside(root, name, path)
             w, h = image_size(image_path)
             f = focals[_key(name)]
-            K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+            K = centred_intrinsics(f, w, h)
             if not np.all(np.isfinite(q_4)) or np.linalg.norm(q_4) < 1e-9:
                 raise DatasetError(path, f"line {lineno}: quaternion {q_4.tolist()} is not a rotation")
             R_c2w = quat_wxyz_to_matrix(q_4).T
