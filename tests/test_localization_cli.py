@@ -20,7 +20,7 @@ def mace(*args, timeout=600):
 def test_info_on_a_map(tiny_map):
     r = mace("info", str(tiny_map))
     assert r.returncode == 0, r.stderr
-    assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 256" in r.stdout
+    assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 512" in r.stdout
     s = json.loads(mace("info", str(tiny_map), "--json").stdout)
     assert s["experts"] == 1 and s["decoder_centres"] == 50 and s["short_side"] == 120
     assert 1.0 < s["file_mb"] < 10.0

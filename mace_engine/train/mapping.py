@@ -39,10 +39,10 @@ class MapConfig:
     encoder: str = "xfeat"
     experts: int = 1  # 0: auto (from the cameras' footprint)
     decoder_centres: int = 50
-    # 256, not ACE's 512: on 2 CPU cores a 256-wide head runs ~2.4x the steps in the same time, and steps
-    # are what it lacks (default town, one region, equal time: 256 x 2400 steps 0.89 m train / 2.1 m query
-    # median vs 512 x 800 steps 2.8 m / 3.3 m). ``--width 512`` restores ACE's head.
-    width: int = 256
+    # ACE's 512. On large walks ``--width 256 --iterations 8000`` is better at the same time (default town,
+    # one region, equal time: 256 x 2400 steps 0.89 m train / 2.1 m query median vs 512 x 800 steps 2.8 m /
+    # 3.3 m), but on the tiny scene at 1000 steps 256 was far less robust across renders (8.3 m vs 2.0 m).
+    width: int = 512
     blocks: int = 1
     buffer: BufferConfig = field(default_factory=BufferConfig)
     train: TrainConfig = field(default_factory=TrainConfig)

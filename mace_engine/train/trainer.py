@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainConfig:
-    iterations: int = 8000  # ~6 min at width 256 on 2 cores (ACE: 25k on a GPU)
+    iterations: int = 4000  # ~6 min at width 512 on 2 cores (ACE: 25k on a GPU)
     batch: int = 5120
     lr_max: float = 5e-3
     lr_start: float = 5e-4
