@@ -22,7 +22,8 @@ def test_info_on_a_map(tiny_map):
     assert r.returncode == 0, r.stderr
     assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 512" in r.stdout
     s = json.loads(mace("info", str(tiny_map), "--json").stdout)
-    assert s["experts"] == 1 and s["decoder_centres"] == 50 and s["short_side"] == 120
+    # 50 centres asked, at most one per 4 cameras: the tiny scene's 160 mapping cameras give 40
+    assert s["experts"] == 1 and s["decoder_centres"] == 40 and s["short_side"] == 120
     assert 1.0 < s["file_mb"] < 10.0
 
 

@@ -213,3 +213,24 @@ def test_map_file_round_trip_and_corruption(tmp_path):
     with pytest.raises(MaceError, match="not a .mace map"):
         load_map(other)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mace", "other.mace", "scene.mace"]  # no temp files
+
+
+def test_decoder_centres_follow_the_camera_count():
+    """At most one centre per 4 cameras; a handful of cameras gets ACE's single mean."""
+    from mace_engine.train.mapping import decoder_centres
+
+    rng = np.random.default_rng(0)
+    many, few = rng.normal(size=(400, 3)), rng.normal(size=(7, 3))
+    assert decoder_centres(many, 50, 0).shape == (50, 3)
+    assert decoder_centres(many[:100], 50, 0).shape == (25, 3)
+    torch.testing.assert_close(decoder_centres(few, 50, 0), torch.from_numpy(few.mean(0, keepdims=True)).float())
+
+
+def test_feature_noise_default_follows_the_capture():
+    """Noise for overlapping walks, none for a handful of photos; an unresolved config is refused."""
+    from mace_engine.train.mapping import auto_feature_noise
+    from mace_engine.train.trainer import TrainConfig, train_head
+
+    assert auto_feature_noise(160) == 1.0 and auto_feature_noise(7) == 0.0
+    with pytest.raises(ValueError, match="feature_noise"):
+        train_head(None, None, TrainConfig())

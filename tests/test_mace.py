@@ -112,3 +112,13 @@ def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):
     assert {f["expert"] for f in g["frames"]} <= {0, 1} and all(0.5 <= f["gate_confidence"] <= 1 for f in g["frames"])
     # Poker tries both experts: it never ends with fewer inliers than the gate's choice
     assert all(fp["inliers"] >= fg["inliers"] for fg, fp in zip(g["frames"], p["frames"]))
+
+
+def test_localization_bench_rejects_unknown_variants(tmp_path):
+    """A typo in ``--variants`` is a one-line error naming the choices, before any mapping starts."""
+    from mace_engine.bench.localization import run_localization_bench
+    from mace_engine.errors import MaceError
+    from mace_engine.train.mapping import MapConfig
+
+    with pytest.raises(MaceError, match="MACE w/o ALF-LB"):
+        run_localization_bench(tmp_path, MapConfig(), 2, variants=("ACE", "MACE w/o balance"))

@@ -120,3 +120,28 @@ def test_splat_cli_writes_everything(tiny_map, tiny_scene, tmp_path):
 
     w, h = Image.open(out / "input_view.png").size
     assert w == 3 * 160 and h == 120
+
+
+def test_per_scene_3dgs_baseline_fits_its_views_and_scores(tiny_map, tiny_scene):
+    """The baseline of ``mace bench splat`` and the demo's PSNR-vs-time figure: Adam on every Gaussian
+    parameter from the localizer's points; its training PSNR must rise and its row must be complete."""
+    from mace_engine.bench.splat_speed import run_baseline
+    from mace_engine.data import load_capture
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.model.mapfile import load_map
+    from mace_engine.splat.train import SplatConfig
+    from mace_engine.splat.views import make_view
+
+    m = load_map(tiny_map)
+    loc = Localizer(m, encoder_from_info(m.encoder))
+    capture = load_capture(tiny_scene)
+    frames = capture.split("train")
+    views = [make_view(loc, f) for f in frames[:: len(frames) // 3][:3]]
+    tests = [make_view(loc, capture.split("test")[0])]
+    row, hist = run_baseline(views, views[:2], tests, SplatConfig(minutes=10, max_steps=40))
+    assert row["steps"] == len(hist) == 40
+    assert row["n_gaussians"] > 1000
+    assert row["input_psnr"] > 12 and 0 < row["heldout_ssim"] <= 1
+    first, last = np.mean([h["psnr"] for h in hist[:8]]), np.mean([h["psnr"] for h in hist[-8:]])
+    assert last > first + 0.5, (first, last)

@@ -26,20 +26,26 @@ def _row(dataset: str, method: str, summary: dict, **extra) -> dict:
     return {"dataset": dataset, "method": method, **{k: summary.get(k) for k in SUMMARY_KEYS if k in summary}, **extra}
 
 
-def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (50, 1), structure: bool = True) -> dict:
+def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (50, 1), structure: bool = True,
+             keep_maps: Path | None = None) -> dict:
+    """``keep_maps``: a folder to keep the maps in (``<dataset>_N<centres>.mace``), e.g. for ``mace splat``."""
     rows = []
+    if keep_maps is not None:
+        keep_maps.mkdir(parents=True, exist_ok=True)
     for root in datasets:
         capture = load_capture(root)
         name = root.name
         for n in centres:
             mcfg = dataclasses.replace(cfg, decoder_centres=n)
             with tempfile.TemporaryDirectory() as tmp:
-                path = Path(tmp) / "scene.mace"
+                path = (keep_maps / f"{name}_N{n}.mace") if keep_maps else Path(tmp) / "scene.mace"
                 m = build_map(capture, mcfg, path)
                 map_mb = path.stat().st_size / 1e6
             loc = Localizer(m, make_encoder(cfg.encoder))
             s = evaluate(loc, capture, "test")["summary"]
-            rows.append(_row(name, f"ACE recipe, 1 expert, decoder N={n}", s, mapping_s=m.stats["mapping_s"], map_mb=map_mb))
+            used = m.experts[0].cfg.n_centres  # fewer than asked on small captures (decoder_centres)
+            label = f"ACE recipe, 1 expert, decoder N={used}" + (f" (asked {n})" if used != n else "")
+            rows.append(_row(name, label, s, mapping_s=m.stats["mapping_s"], map_mb=map_mb))
         if structure:
             r = evaluate_structure(capture, StructureConfig(short_side=cfg.buffer.short_side))
             rows.append(_row(name, "structure-based (SIFT + triangulation + PnP)", r["summary"], mapping_s=r["build_s"]))

@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.data import Capture, load_capture
 from mace_engine.encoders import make_encoder
+from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import SceneMap
@@ -63,12 +65,15 @@ def _usage_ratio(frames: list[dict], K: int) -> float:
     return float(u.max() / max(u.min(), 1)) if K > 1 else 1.0
 
 
-VARIANTS = ("ACE", "MACE", "MACE w/o ALF-LB", "MACE w/o decoder")
+VARIANTS = LOCALIZATION_VARIANTS
 
 
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
                            variants: tuple[str, ...] = VARIANTS, keep_maps: Path | None = None) -> dict:
     """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        raise MaceError(f"unknown localization variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
     if keep_maps is not None:
         keep_maps.mkdir(parents=True, exist_ok=True)
     capture = load_capture(data)
@@ -103,7 +108,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "experts": experts,
-            "short_side": maps["ACE"].short_side, "rows": rows,
+            "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate)",

@@ -18,7 +18,7 @@ from mace_engine.splat.merge import concat_gaussians
 from mace_engine.splat.metrics import psnr, ssim
 from mace_engine.splat.pipeline import evenly, nearest_views
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
-from mace_engine.splat.views import make_view
+from mace_engine.splat.views import SplatView, make_view
 
 COLUMNS = ["method", "budget_min", "steps", "n_gaussians", "input_psnr", "input_ssim", "heldout_psnr", "heldout_ssim"]
 
@@ -57,16 +57,8 @@ def run_splat_bench(map_path: Path, data: Path, minutes: float, max_views: int =
 
     rows = [{"method": "feed-forward head", "budget_min": minutes, "steps": len(head_hist),
              "n_gaussians": int(views[0].size[0] * views[0].size[1]), **_scores(head_render, eval_set, tests)}]
-    median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
-    init = init_from_views(views, voxel_m=2 * median_depth / float(views[0].K_33[0, 0]))
-    scene, base_hist = optimise_scene(init, views, cfg)
-
-    def base_render(src, target):
-        v = src or target
-        return render_view(scene, v).image_HW3, v.image_3HW.permute(1, 2, 0)
-
-    rows.append({"method": "per-scene 3DGS (same points)", "budget_min": minutes, "steps": len(base_hist),
-                 "n_gaussians": int(scene.means_N3.shape[0]), **_scores(base_render, eval_set, tests)})
+    base_row, base_hist = run_baseline(views, eval_set, tests, cfg)
+    rows.append(base_row)
     if figure is not None:
         plot_curves({"feed-forward head": head_hist, "per-scene 3DGS": base_hist}, figure)
     return {"benchmark": "splat", "map": str(map_path), "data": str(data), "machine": platform.processor(),
@@ -76,6 +68,22 @@ def run_splat_bench(map_path: Path, data: Path, minutes: float, max_views: int =
             "notes": ["input views: mapping views rendered from their own Gaussians (head) or the scene (baseline); "
                       "held-out: test frames at their ground-truth poses, from the 2 nearest mapping views' Gaussians "
                       "(head) or the scene (baseline)", "LPIPS: unavailable (no backbone weights here)"]}
+
+
+def run_baseline(views: list[SplatView], eval_set: list[SplatView], tests: list[SplatView],
+                 cfg: SplatConfig) -> tuple[dict, list[dict]]:
+    """Per-scene 3DGS from the same localizer points for ``cfg.minutes``: its table row (scored on the input
+    views ``eval_set`` and the held-out ``tests`` at their own poses) and its PSNR history."""
+    median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
+    init = init_from_views(views, voxel_m=2 * median_depth / float(views[0].K_33[0, 0]))
+    scene, history = optimise_scene(init, views, cfg)
+
+    def render(src, target):
+        v = src or target
+        return render_view(scene, v).image_HW3, v.image_3HW.permute(1, 2, 0)
+
+    return ({"method": "per-scene 3DGS (same points)", "budget_min": cfg.minutes, "steps": len(history),
+             "n_gaussians": int(scene.means_N3.shape[0]), **_scores(render, eval_set, tests)}, history)
 
 
 def plot_curves(curves: dict, path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.bench.report import write_report
 
 
@@ -22,6 +23,7 @@ def register(sub) -> None:
     c.add_argument("--short-side", type=int, default=None)
     c.add_argument("--centres", default="50,1", help="decoder centre counts to compare (default 50,1)")
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
+    c.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the maps in (<dataset>_N<centres>.mace)")
     _outputs(c)
     c.set_defaults(func=run_core)
     lo = bsub.add_parser("localization", help="ACE, Poker, MACE and its ablations on one capture (the paper's table)")
@@ -32,7 +34,7 @@ def register(sub) -> None:
     lo.add_argument("--short-side", type=int, default=None)
     lo.add_argument("--feature-noise", type=float, default=None)
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
-    lo.add_argument("--variants", default="ACE,MACE,MACE w/o ALF-LB,MACE w/o decoder",
+    lo.add_argument("--variants", default=",".join(LOCALIZATION_VARIANTS),
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
     lo.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the map files in (ACE.mace, MACE.mace, ...)")
     _outputs(lo)
@@ -82,7 +84,8 @@ def run_core(args: argparse.Namespace) -> int:
     if args.buffer or args.short_side:
         cfg = dataclasses.replace(cfg, buffer=dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
                                                                   short_side=args.short_side or cfg.buffer.short_side))
-    data = bench(args.data, cfg, tuple(int(c) for c in args.centres.split(",")), not args.no_structure)
+    data = bench(args.data, cfg, tuple(int(c) for c in args.centres.split(",")), not args.no_structure,
+                 keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization core: {data['iterations']} iterations, buffer {data['buffer']}, "
                        f"short side {data['short_side']}"))
@@ -112,8 +115,7 @@ def _map_config(args: argparse.Namespace):
 
     cfg = MapConfig()
     train = dataclasses.replace(cfg.train, iterations=args.iterations or cfg.train.iterations,
-                                feature_noise=cfg.train.feature_noise if getattr(args, "feature_noise", None) is None
-                                else args.feature_noise)
+                                feature_noise=getattr(args, "feature_noise", None))  # None: auto
     buffer = dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
                                  short_side=args.short_side or cfg.buffer.short_side)
     return dataclasses.replace(cfg, train=train, buffer=buffer)

@@ -25,7 +25,7 @@ def register(sub) -> None:
     p.add_argument("--no-balance", action="store_true", help="MACE without ALF-LB (router bias stays 0)")
     p.add_argument("--encoder", default="xfeat", help="xfeat (default) or ace:PATH to ACE's encoder weights")
     p.add_argument("--decoder-centres", type=int, default=DEFAULTS.decoder_centres,
-                   help=f"position-decoder centres (k-means of the cameras); 1 = ACE's mean (default {DEFAULTS.decoder_centres})")
+                   help=f"position-decoder centres (k-means of the cameras; at most one per 4 cameras); 1 = ACE's mean (default {DEFAULTS.decoder_centres})")
     p.add_argument("--iterations", type=int, default=DEFAULTS.train.iterations,
                    help=f"training iterations (default {DEFAULTS.train.iterations})")
     p.add_argument("--batch", type=int, default=DEFAULTS.train.batch, help="cells per iteration")
@@ -34,8 +34,9 @@ def register(sub) -> None:
                    help=f"working resolution: short image side in pixels (default {DEFAULTS.buffer.short_side}, "
                         "or the photos' own when smaller: upsampling adds no detail)")
     p.add_argument("--width", type=int, default=DEFAULTS.width, help="head width")
-    p.add_argument("--feature-noise", type=float, default=DEFAULTS.train.feature_noise,
-                   help="feature noise during training, fraction of each channel's spread (GLACE's diffusion)")
+    p.add_argument("--feature-noise", type=float, default=None,
+                   help="feature noise during training, fraction of each channel's spread (GLACE's diffusion); "
+                        "default: 1.0 with 50+ mapping frames, else 0")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--seed", type=int, default=0)
     add_read_options(p)

@@ -17,13 +17,15 @@ from export.cameras import CameraRecord
 from export.io import read_splats, write_splats
 from mace_engine.atomic import atomic_file
 from mace_engine.bench.localization import run_localization_bench
+from mace_engine.bench.splat_speed import run_baseline
 from mace_engine.data import load_capture
 from mace_engine.demo.report import write_report
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
-from mace_engine.splat.pipeline import SplatJob, run_splat
+from mace_engine.splat.pipeline import SplatJob, evenly, mapping_views, run_splat
 from mace_engine.splat.train import SplatConfig
+from mace_engine.splat.views import make_view
 from mace_engine.synth.generate import SynthConfig, generate
 from mace_engine.train.mapping import MapConfig
 from mace_engine.train.trainer import TrainConfig
@@ -38,12 +40,13 @@ class DemoConfig:
     experts: int = 4
     iterations: int = TrainConfig().iterations
     splat_minutes: float = 10.0
+    baseline_minutes: float = 10.0  # per-scene 3DGS from the same points (the PSNR-vs-time figure); 0 skips it
     splat_views: int = 96
     seed: int = 0
 
     @classmethod
     def quick(cls) -> "DemoConfig":
-        return cls(preset="tiny", experts=2, iterations=600, splat_minutes=1.0, splat_views=16)
+        return cls(preset="tiny", experts=2, iterations=600, splat_minutes=1.0, baseline_minutes=1.0, splat_views=16)
 
 
 def localized_cameras(frames_result: list[dict], capture) -> list[CameraRecord]:
@@ -98,8 +101,18 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     m = load_map(mace_map)
     splat_dir = out / "splats"
     job = SplatJob(train=SplatConfig(minutes=cfg.splat_minutes, seed=cfg.seed), max_views=cfg.splat_views)
-    splat_metrics = run_splat(Localizer(m, encoder_from_info(m.encoder)), capture, splat_dir, job)
+    loc = Localizer(m, encoder_from_info(m.encoder))
+    views = mapping_views(loc, capture, job.max_views)
+    splat_metrics = run_splat(loc, capture, splat_dir, job, views=views)
     timings["splat_s"] = time.time() - t
+    baseline = None
+    if cfg.baseline_minutes > 0:
+        t = time.time()
+        tests = [make_view(loc, f) for f in evenly(capture.split("test"), job.eval_views)]
+        row, history = run_baseline(views, evenly(views, job.eval_views), tests,
+                                    SplatConfig(minutes=cfg.baseline_minutes, seed=cfg.seed))
+        baseline = {"row": row, "history": history}
+        timings["baseline_3dgs_s"] = time.time() - t
     t = time.time()
     cams = localized_cameras(loc_table["frames"]["MACE"], capture)
     merged, _ = read_splats(splat_dir / "merged.ply")
@@ -114,7 +127,8 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     timings["blend_s"] = time.time() - t
     timings["total_s"] = time.time() - t0
     result = {"preset": cfg.preset, "config": dataclasses.asdict(cfg), "localization": loc_table["rows"],
-              "splat": splat_metrics, "assets": assets, "blend": blend, "timings": timings}
+              "splat": splat_metrics, "splat_baseline": baseline and baseline["row"], "assets": assets, "blend": blend,
+              "timings": timings}
     _write_json(out / "demo.json", result)
-    write_report(out, result, loc_table, capture)
+    write_report(out, result, loc_table, capture, baseline_history=baseline and baseline["history"])
     return result

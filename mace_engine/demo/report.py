@@ -11,6 +11,7 @@ import numpy as np
 from mace_engine.atomic import atomic_file
 from mace_engine.bench.localization import COLUMNS
 from mace_engine.bench.report import markdown_table
+from mace_engine.bench.splat_speed import plot_curves
 
 
 def _plt():
@@ -58,30 +59,26 @@ def error_by_expert(rows: list[dict], path: Path) -> None:
     _save(fig, path)
 
 
-def psnr_curve(history: list[dict], path: Path) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    t = np.array([h["t_s"] for h in history]) / 60
-    p = np.array([h["psnr"] for h in history])
-    k = max(1, len(p) // 50)
-    ax.plot(t[k - 1:], np.convolve(p, np.ones(k) / k, mode="valid"))
-    ax.set_xlabel("head training time (min)")
-    ax.set_ylabel("training-view PSNR (dB)")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    _save(fig, path)
+def _baseline_lines(b: dict | None) -> list[str]:
+    if not b:
+        return []
+    held = f"{b['heldout_psnr']:.2f} dB" if b["heldout_psnr"] is not None else "n/a"
+    return [f"- per-scene 3DGS from the same points, same rasterizer, {b['budget_min']:g} min ({b['steps']} steps, "
+            f"{b['n_gaussians']} Gaussians): input views PSNR {b['input_psnr']:.2f} dB, SSIM {b['input_ssim']:.3f}; "
+            f"held-out {held}"]
 
 
 def _fmt(d: dict | None) -> str:
     return "n/a" if not d else f"PSNR {d['psnr']:.2f} dB, SSIM {d['ssim']:.3f} ({d['n']} views)"
 
 
-def write_report(out: Path, result: dict, loc_table: dict, capture) -> None:
+def write_report(out: Path, result: dict, loc_table: dict, capture, baseline_history: list[dict] | None = None) -> None:
     error_cdf(loc_table["frames"], out / "error_cdf.png")
     error_by_expert(loc_table["frames"]["MACE"], out / "error_by_expert.png")
     history = json.loads((out / "splats" / "history.json").read_text())
     if history:
-        psnr_curve(history, out / "psnr_vs_time.png")
+        curves = {"feed-forward head": history} | ({"per-scene 3DGS": baseline_history} if baseline_history else {})
+        plot_curves(curves, out / "psnr_vs_time.png")
     s = result["splat"]
     t = result["timings"]
     md = [f"# MACE demo: synthetic `{result['preset']}` scene", "",
@@ -94,7 +91,7 @@ def write_report(out: Path, result: dict, loc_table: dict, capture) -> None:
           "## Gaussian splats (feed-forward head, frozen MACE localizer)", "",
           f"- input views: {_fmt(s['input_view'])}", f"- held-out views: {_fmt(s['heldout_view'])}",
           f"- {s['steps']} head steps in {s['train_s']:.0f} s; merged scene {s['n_gaussians']} Gaussians",
-          f"- LPIPS: {s['lpips']}", "", "photo | render | error x4 (input view, held-out view):", "",
+          f"- LPIPS: {s['lpips']}", *_baseline_lines(result.get("splat_baseline")), "", "photo | render | error x4 (input view, held-out view):", "",
           "![input](splats/input_view.png)", "", "![held-out](splats/heldout_view.png)", "",
           "![PSNR vs time](psnr_vs_time.png)", "", "## Assets", ""]
     md += [f"- `{Path(a['path']).relative_to(out)}` ({a['mb']:.1f} MB)" for a in result["assets"].values()]

@@ -81,14 +81,22 @@ def score(head: GaussianHead, views: list[SplatView], localizer: Localizer, capt
                 if v else None) for k, v in scores.items()}
 
 
-def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJob = SplatJob()) -> dict:
-    t_start = time.perf_counter()
-    frames = evenly(capture.split("train"), job.max_views)
+def mapping_views(localizer: Localizer, capture: Capture, max_views: int) -> list[SplatView]:
+    """``max_views`` evenly spaced mapping frames as splat views (photo, features, localizer points)."""
+    frames = evenly(capture.split("train"), max_views)
     views = []
     with Progress("splat views", len(frames)) as bar:
         for i, f in enumerate(frames):
             views.append(make_view(localizer, f))
             bar.update_to(i + 1)
+    return views
+
+
+def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJob = SplatJob(),
+              views: list[SplatView] | None = None) -> dict:
+    """``views``: the mapping views if the caller already built them (``mapping_views``)."""
+    t_start = time.perf_counter()
+    views = views if views is not None else mapping_views(localizer, capture, job.max_views)
     head = GaussianHead(GaussianHeadConfig(in_channels=views[0].feats_Chw.shape[0]))
     history = train_gaussian_head(head, views, job.train)
     with atomic_dir(out_dir) as tmp:

@@ -53,14 +53,35 @@ class MapConfig:
     seed: int = 0
 
 
+CAMERAS_PER_CENTRE = 4
+
+
 def decoder_centres(centers_N3: np.ndarray, n: int, seed: int) -> torch.Tensor:
-    """Position-decoder centres: k-means of the camera positions (n == 1: their mean, as ACE)."""
+    """Position-decoder centres: k-means of the camera positions (n == 1: their mean, as ACE).
+
+    ``n`` is an upper bound: at most one centre per ``CAMERAS_PER_CENTRE`` cameras, so a capture with
+    fewer than 8 cameras gets ACE's mean. K-means of a handful of cameras into many centres only repeats
+    the cameras, and on fountain-P11 (7 cameras) N = 50 was worse in every run (5.1 cm vs 2.5 cm at 6000
+    iterations; 3.1 vs 2.4 cm at 4000)."""
+    n = min(n, len(centers_N3) // CAMERAS_PER_CENTRE)
     if n <= 1:
         return torch.from_numpy(centers_N3.mean(axis=0, keepdims=True)).float()
     C, _ = kmeans(centers_N3, n, seed)
     if len(C) < n:  # fewer distinct cameras than centres: repeat some (their logits share the weight)
         C = np.concatenate([C, C[np.arange(n - len(C)) % len(C)]])
     return torch.from_numpy(C).float()
+
+
+NOISE_MIN_FRAMES = 50
+
+
+def auto_feature_noise(n_frames: int) -> float:
+    """The default feature noise: 1.0 for walks of ``NOISE_MIN_FRAMES`` or more overlapping mapping frames,
+    0 for a handful of wide-baseline photos. Measured: on the synthetic walks (160 and 640 frames) noise 1.0
+    is what pins depth (tiny queries 9.5 m -> 1.2 m); on Strecha's 5-7 photos it only corrupts the
+    features (6000 iterations, noise 1.0 vs the earlier noise-free maps: Herz-Jesus 17.3 vs 6.3 cm,
+    entry 22.3 vs 9.5 cm; fountain at width 256: 4.7 vs 3.7 cm)."""
+    return 1.0 if n_frames >= NOISE_MIN_FRAMES else 0.0
 
 
 def working_short_side(frames, short_side: int) -> int:
@@ -73,6 +94,9 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     torch.manual_seed(cfg.seed)
     frames = capture.split("train")
     cfg = replace(cfg, buffer=replace(cfg.buffer, short_side=working_short_side(frames, cfg.buffer.short_side)))
+    if cfg.train.feature_noise is None:
+        cfg = replace(cfg, train=replace(cfg.train, feature_noise=auto_feature_noise(len(frames))))
+        log.info("feature noise %.1f (auto, %d mapping frames)", cfg.train.feature_noise, len(frames))
     positions = capture.camera_centers("train")
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)

@@ -18,7 +18,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainConfig:
-    iterations: int = 4000  # ~6 min at width 512 on 2 cores (ACE: 25k on a GPU)
+    # ~8 min of training at width 512 on 2 cores: a few-hundred-frame scene maps in under 10 min (ACE: 25k
+    # steps on a GPU). `--iterations` scales time and accuracy together.
+    iterations: int = 6000
     batch: int = 5120
     lr_max: float = 5e-3
     lr_start: float = 5e-4
@@ -26,8 +28,9 @@ class TrainConfig:
     seed: int = 0
     #: Gaussian noise added to the input features, as a fraction of each channel's spread in the buffer
     #: (GLACE's feature diffusion): a head that cannot memorise exact features must map a point's
-    #: features from neighbouring views to one place, which pins its depth.
-    feature_noise: float = 1.0
+    #: features from neighbouring views to one place, which pins its depth. None: ``build_map`` picks it
+    #: from the capture (``mapping.auto_feature_noise``).
+    feature_noise: float | None = None
     loss: LossConfig = field(default_factory=LossConfig)
 
 
@@ -48,6 +51,8 @@ def feature_spread(buf: TrainingBuffer, rows: torch.Tensor | None = None) -> tor
 def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: torch.Tensor | None = None,
                task: str = "train") -> TrainLog:
     """Train ``head`` in place on buffer rows ``rows`` (default: all)."""
+    if cfg.feature_noise is None:
+        raise ValueError("TrainConfig.feature_noise is None: resolve it first (mapping.auto_feature_noise)")
     gen = torch.Generator().manual_seed(cfg.seed)
     rows = torch.arange(len(buf)) if rows is None else rows
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_start)
