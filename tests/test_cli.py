@@ -49,3 +49,15 @@ def test_info_text_tiny(tiny_scene):
 def test_bad_arguments_fail_cleanly(args):
     r = mace(*args)
     assert r.returncode == 2 and r.stderr.strip()
+
+
+def test_demo_report_lists_the_localized_queries():
+    """The report's per-method line: a method that localizes nothing says so instead of printing inf."""
+    from mace_engine.demo.report import localized_lines
+
+    frames = {"ACE": [{"localized": False, "t_err_cm": None, "r_err_deg": None}] * 3,
+              "MACE": [{"localized": True, "t_err_cm": 50.0, "r_err_deg": 1.0},
+                       {"localized": True, "t_err_cm": 150.0, "r_err_deg": 3.0},
+                       {"localized": False, "t_err_cm": None, "r_err_deg": None}]}
+    assert localized_lines(frames) == ["- ACE: 0 of 3 localized; none",
+                                       "- MACE: 2 of 3 localized; median 1.00 m / 2.00 deg"]

@@ -26,7 +26,9 @@ def run(args: argparse.Namespace) -> int:
     for name in ("ACE", "Poker", "MACE"):
         if name in rows:
             x = rows[name]
-            print(f"{name:6s} median {x['median_t_cm']:.1f} cm / {x['median_r_deg']:.2f} deg, "
+            median = (f"median {x['median_t_cm']:.1f} cm / {x['median_r_deg']:.2f} deg"
+                      if x["median_t_cm"] != float("inf") else "median n/a (under half localized)")
+            print(f"{name:6s} {x['pct_localized']:.0f}% localized, {median}, "
                   f"{x['pct_25cm_2deg']:.0f}% within 25 cm / 2 deg, latency {x['latency_ms_median']:.0f} ms")
     s = r["splat"]
     print(f"splats input-view PSNR {s['input_view']['psnr']:.2f} dB; held-out "

@@ -59,6 +59,17 @@ def error_by_expert(rows: list[dict], path: Path) -> None:
     _save(fig, path)
 
 
+def localized_lines(frames: dict) -> list[str]:
+    """One line per method: how many queries are localized and their median errors."""
+    out = []
+    for name, rows in frames.items():
+        ok = [r for r in rows if r["localized"]]
+        med = (f"median {np.median([r['t_err_cm'] for r in ok]) / 100:.2f} m / "
+               f"{np.median([r['r_err_deg'] for r in ok]):.2f} deg" if ok else "none")
+        out.append(f"- {name}: {len(ok)} of {len(rows)} localized; {med}")
+    return out
+
+
 def _baseline_lines(b: dict | None) -> list[str]:
     if not b:
         return []
@@ -86,7 +97,9 @@ def write_report(out: Path, result: dict, loc_table: dict, capture, baseline_his
           f"({capture.frames[0].width}x{capture.frames[0].height}); ground truth from the generator.", "",
           "## Localization (test queries)", "", markdown_table(result["localization"], COLUMNS),
           "Poker runs the MACE map's experts, all of them, and keeps the most inliers. "
-          "`active_mb`: weights used per query.", "",
+          "`active_mb`: weights used per query. Medians count a query that is not localized as infinitely "
+          "wrong (`inf` when fewer than half are localized); over the localized ones:", "",
+          *localized_lines(loc_table["frames"]), "",
           "![routing](routing.png)", "", "![error CDF](error_cdf.png) ![error by expert](error_by_expert.png)", "",
           "## Gaussian splats (feed-forward head, frozen MACE localizer)", "",
           f"- input views: {_fmt(s['input_view'])}", f"- held-out views: {_fmt(s['heldout_view'])}",
