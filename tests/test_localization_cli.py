@@ -8,8 +8,10 @@ import pytest
 from PIL import Image
 
 EVAL_SUMMARY_KEYS = {"n_frames", "pct_localized", "median_t_cm", "median_r_deg", "pct_5cm_5deg", "pct_10cm_5deg",
-                     "pct_25cm_2deg", "latency_ms_median", "latency_ms_p90"}
-EVAL_FRAME_KEYS = {"name", "localized", "t_err_cm", "r_err_deg", "inliers", "expert", "c2w"}
+                     "pct_25cm_2deg", "latency_ms_median", "latency_ms_p90", "median_t_cm_unguarded",
+                     "median_r_deg_unguarded"}
+EVAL_FRAME_KEYS = {"name", "localized", "t_err_cm", "r_err_deg", "inliers", "expert", "c2w", "t_err_unguarded_cm",
+                   "r_err_unguarded_deg"}
 
 
 def mace(*args, timeout=600):
@@ -43,6 +45,11 @@ def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):
     assert len(lines) == s["n_frames"] and len(lines[0].split()) == 11
     ok = [f for f in data["frames"] if f["localized"]]
     assert all(f["t_err_cm"] is not None and f["inliers"] >= 50 for f in ok)
+    # RANSAC's pose before the guard is scored for every frame it found one for; for a localized frame it
+    # is the reported pose, and the unguarded median is never above the guarded one's inf-padded median.
+    assert all(f["t_err_unguarded_cm"] == f["t_err_cm"] and f["r_err_unguarded_deg"] == f["r_err_deg"] for f in ok)
+    assert all(f["t_err_unguarded_cm"] is not None for f in data["frames"] if f["inliers"] >= 4)
+    assert s["median_t_cm_unguarded"] <= s["median_t_cm"]
 
 
 def test_tiny_map_localizes_most_queries(tiny_map, tiny_scene, tmp_path):

@@ -24,7 +24,8 @@ from mace_engine.train.buffer import to_tensor
 from mace_engine.train.mapping import MapConfig, build_map
 
 COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
-           "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min", "routing_accuracy"]
+           "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded",
+           "usage_max_over_min", "routing_accuracy"]
 
 
 def active_mb(m: SceneMap, experts_run: int) -> float:
@@ -65,15 +66,12 @@ def _usage_ratio(frames: list[dict], K: int) -> float:
     return float(u.max() / max(u.min(), 1)) if K > 1 else 1.0
 
 
-VARIANTS = LOCALIZATION_VARIANTS
-
-
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
-                           variants: tuple[str, ...] = VARIANTS, keep_maps: Path | None = None) -> dict:
+                           variants: tuple[str, ...] = LOCALIZATION_VARIANTS, keep_maps: Path | None = None) -> dict:
     """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in variants if v not in LOCALIZATION_VARIANTS]
     if unknown or not variants:
-        raise MaceError(f"unknown localization variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
+        raise MaceError(f"unknown localization variant(s) {unknown}; choose from {', '.join(LOCALIZATION_VARIANTS)}")
     if keep_maps is not None:
         keep_maps.mkdir(parents=True, exist_ok=True)
     capture = load_capture(data)
@@ -100,7 +98,8 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             rows.append({"method": label, "experts": K, "map_mb": map_mb,
                          "active_mb": active_mb(m, K if routing == "all" else 1), "mapping_s": m.stats["mapping_s"],
                          **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg",
-                                              "pct_25cm_2deg", "pct_localized")},
+                                              "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded",
+                                              "median_r_deg_unguarded")},
                          "usage_max_over_min": _usage_ratio(res["frames"], K),
                          "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if routing == "gate" else None,
                          "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")})
@@ -112,7 +111,8 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate)",
-                      "usage_max_over_min: queries routed to the busiest / the least used expert"]}
+                      "usage_max_over_min: queries routed to the busiest / the least used expert",
+                      "*_unguarded: medians over RANSAC's poses before the not-localized guard"]}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -14,7 +14,7 @@ from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
 from mace_engine.splat.baseline import init_from_views, optimise_scene
 from mace_engine.splat.head import GaussianHead, GaussianHeadConfig
-from mace_engine.splat.merge import concat_gaussians
+from mace_engine.splat.merge import concat_gaussians, voxel_size_m
 from mace_engine.splat.metrics import psnr, ssim
 from mace_engine.splat.pipeline import evenly, nearest_views
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
@@ -74,8 +74,7 @@ def run_baseline(views: list[SplatView], eval_set: list[SplatView], tests: list[
                  cfg: SplatConfig) -> tuple[dict, list[dict]]:
     """Per-scene 3DGS from the same localizer points for ``cfg.minutes``: its table row (scored on the input
     views ``eval_set`` and the held-out ``tests`` at their own poses) and its PSNR history."""
-    median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
-    init = init_from_views(views, voxel_m=2 * median_depth / float(views[0].K_33[0, 0]))
+    init = init_from_views(views, voxel_m=voxel_size_m(views, voxel_px=2.0))
     scene, history = optimise_scene(init, views, cfg)
 
     def render(src, target):

@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{s['n_frames']} frames: {s['pct_localized']:.1f}% localized, median {s['median_t_cm']:.1f} {unit} / "
           f"{s['median_r_deg']:.2f} deg, 5cm/5deg {s['pct_5cm_5deg']:.1f}%, 10cm/5deg {s['pct_10cm_5deg']:.1f}%, "
           f"25cm/2deg {s['pct_25cm_2deg']:.1f}%, latency median {s['latency_ms_median']:.0f} ms "
-          f"(p90 {s['latency_ms_p90']:.0f})")
+          f"(p90 {s['latency_ms_p90']:.0f}); before the not-localized guard: median {s['median_t_cm_unguarded']:.1f} "
+          f"{unit} / {s['median_r_deg_unguarded']:.2f} deg")
     if args.json:
         with atomic_file(args.json, "w") as f:
             json.dump(result, f, indent=1)

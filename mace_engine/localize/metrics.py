@@ -32,6 +32,10 @@ def threshold_key(t_m: float, r_deg: float) -> str:
     return f"pct_{round(t_m * 100)}cm_{r_deg:g}deg"
 
 
+def _or_inf(x) -> float:
+    return math.inf if x is None else float(x)
+
+
 def summarize(frames: list[dict], thresholds=DEFAULT_THRESHOLDS) -> dict:
     """``frames``: dicts with localized, t_err_cm, r_err_deg, timings_ms. Unlocalized frames count as
     failures in every threshold; medians are over all frames (inf for failures)."""
@@ -42,6 +46,12 @@ def summarize(frames: list[dict], thresholds=DEFAULT_THRESHOLDS) -> dict:
            "median_t_cm": float(np.median(t)) if n else math.inf, "median_r_deg": float(np.median(r)) if n else math.inf}
     for tm, rd in thresholds:
         out[threshold_key(tm, rd)] = 100.0 * float(np.mean((t <= tm * 100) & (r <= rd))) if n else 0.0
+    # The same medians over RANSAC's poses before the not-localized guard (inf where PnP found none):
+    # they compare methods that all fail the guard.
+    tu = np.array([_or_inf(f.get("t_err_unguarded_cm")) for f in frames], dtype=np.float64)
+    ru = np.array([_or_inf(f.get("r_err_unguarded_deg")) for f in frames], dtype=np.float64)
+    out["median_t_cm_unguarded"] = float(np.median(tu)) if n else math.inf
+    out["median_r_deg_unguarded"] = float(np.median(ru)) if n else math.inf
     for stage in ("total", "encoder", "head", "ransac"):
         vals = [f["timings_ms"][stage] for f in frames if stage in f.get("timings_ms", {})]
         key = "latency_ms" if stage == "total" else f"latency_ms_{stage}"

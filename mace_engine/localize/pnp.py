@@ -27,6 +27,9 @@ class PnPResult:
     inliers: int
     inlier_ratio: float
     reason: str = ""
+    # RANSAC's pose (camera-to-world) even when the guard rejected it: for evaluation only (how far off a
+    # rejected frame was), never reported as a localization.
+    estimate_c2w_44: np.ndarray | None = None
 
 
 def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, width: int, height: int,
@@ -45,7 +48,11 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     inliers = int(info.get("num_inliers", 0))
     ratio = inliers / max(1, n)
     w2c = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
-    if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio or not np.isfinite(w2c).all():
+    if not np.isfinite(w2c).all():
+        return PnPResult(False, None, inliers, ratio, "RANSAC returned a non-finite pose")
+    c2w = invert_rigid(w2c)
+    if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio:
         return PnPResult(False, None, inliers, ratio, f"{inliers} inliers ({100 * ratio:.0f}% of {n} cells; needs "
-                                                      f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)")
-    return PnPResult(True, invert_rigid(w2c), inliers, ratio)
+                                                      f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)",
+                         estimate_c2w_44=c2w)
+    return PnPResult(True, c2w, inliers, ratio, estimate_c2w_44=c2w)

@@ -20,6 +20,13 @@ def concat_gaussians(parts: list[Gaussians]) -> Gaussians:
                                                      for p in parts])))
 
 
+def voxel_size_m(views, voxel_px: float) -> float:
+    """Edge of a merge voxel in world units: ``voxel_px`` pixel footprints at the views' median depth
+    (median over the views of each view's median depth; the focal of the first view, in pixels)."""
+    median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
+    return voxel_px * median_depth / float(views[0].K_33[0, 0])
+
+
 def merge_views(parts: list[Gaussians], voxel_m: float, min_opacity: float = 0.05) -> Gaussians:
     g = concat_gaussians([Gaussians(*(t.detach() for t in (p.means_N3, p.quats_N4, p.scales_N3, p.opacities_N,
                                                             p.sh_NK3))) for p in parts])

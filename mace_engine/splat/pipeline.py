@@ -19,7 +19,7 @@ from mace_engine.data import Capture, Frame
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
 from mace_engine.splat.head import GaussianHead, GaussianHeadConfig
-from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set
+from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set, voxel_size_m
 from mace_engine.splat.metrics import psnr, ssim
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
 from mace_engine.splat.views import SplatView, make_view
@@ -107,8 +107,7 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
             parts = [view_gaussians(head, v) for v in views]
         for v, g in list(zip(views, parts))[:: max(1, len(views) // max(job.write_views, 1))][: job.write_views]:
             write_splats(tmp / "views" / f"{Path(v.name).stem}.ply", to_splat_set(g, meta))
-        median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
-        voxel = job.voxel_px * median_depth / float(views[0].K_33[0, 0])
+        voxel = voxel_size_m(views, job.voxel_px)
         merged = merge_views(parts, voxel)
         write_splats(tmp / "merged.ply", to_splat_set(merged, meta))
         metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
