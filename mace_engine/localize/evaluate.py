@@ -27,12 +27,12 @@ def evaluate(localizer: Localizer, capture: Capture, split: str = "test", thresh
             res = localizer.localize(image, K)
             row = {"name": f.name, **res.to_dict(), "t_err_cm": None, "r_err_deg": None,
                    "t_err_unguarded_cm": None, "r_err_unguarded_deg": None}
-            if res.pnp.localized:
-                t_err, r_err = pose_errors(f.c2w_44, res.pnp.c2w_44)
-                row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err
-            if res.pnp.estimate_c2w_44 is not None:  # RANSAC's pose before the not-localized guard
+            # RANSAC's pose before the not-localized guard; for a localized frame it is the reported pose.
+            if res.pnp.estimate_c2w_44 is not None:
                 t_err, r_err = pose_errors(f.c2w_44, res.pnp.estimate_c2w_44)
                 row["t_err_unguarded_cm"], row["r_err_unguarded_deg"] = 100.0 * t_err, r_err
+                if res.pnp.localized:
+                    row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err
             rows.append(row)
             bar.update_to(i + 1)
     return {"summary": summarize(rows, thresholds), "unit": capture.unit, "frames": rows}
