@@ -9,6 +9,7 @@ import torch
 from export.conventions import invert_rigid, quat_wxyz_to_matrix
 from mace_engine.encoders import cell_centers, make_encoder
 from mace_engine.encoders.ace import AceEncoderNet, rgb_to_ace_input
+from mace_engine.encoders.texture import cell_texture, textured_cells
 from mace_engine.errors import MaceError
 from mace_engine.localize.metrics import pose_errors, rotation_error_deg, summarize
 from mace_engine.localize.pnp import PnPConfig, solve_pnp
@@ -126,6 +127,46 @@ def test_valid_cells_need_the_whole_block_inside():
     assert keep[:2, 0].all() and not keep[:, 1].any() and not keep[:, 2].any() and not keep[2].any()
 
 
+def test_cell_texture_is_the_spread_of_the_window_centred_on_the_cell():
+    """A vertical edge at x = 16 (grey 0 | 200): with XFeat's offset 0 the cell at pixel 16 sees
+    [12, 20), half of each side (std 100); with offset 4 the cell windows are the 8x8 blocks, which
+    the edge does not cut. The grid is ceil(H / 8) x ceil(W / 8), like the encoders'."""
+    im = np.zeros((20, 30, 3), np.uint8)
+    im[:, 16:] = 200
+    t = cell_texture(im, 0.0)
+    assert t.shape == (3, 4)
+    torch.testing.assert_close(t[:, 2], torch.full((3,), 100.0))
+    assert t[:, [0, 1, 3]].max() == 0
+    assert cell_texture(im, 4.0).max() == 0
+    keep = textured_cells(im, 0.0, 2.0)
+    assert keep.dtype == torch.bool and keep[:, 2].all() and not keep[:, [0, 1, 3]].any()
+    assert textured_cells(im, 0.0, 0.0).all()  # 0: every cell, flat or not
+
+
+def test_flat_cells_are_left_out_of_mapping_and_localization():
+    """A map built with ``min_cell_std`` has no flat cells in its buffer, records the threshold, and its
+    localizer gives PnP the same cells; a map from before the filter (no key) uses every cell."""
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.train.buffer import BufferConfig, build_buffer
+
+    enc = make_encoder("xfeat")
+    im = np.full((48, 64, 3), 90, np.uint8)
+    im[:, 32:] = np.random.default_rng(0).integers(0, 255, (48, 32, 3))  # right half textured
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    still = AugmentConfig(scale_min=1.0, scale_max=1.0, max_rotation_deg=0.0, brightness=0.0, contrast=0.0)
+    buf = build_buffer(enc, [None], BufferConfig(size=10_000, max_passes=2, augment=still, min_cell_std=4.0),
+                       images=[(im, K, np.eye(4))])
+    # XFeat's cell at pixel 8 j sees [8 j - 4, 8 j + 4): columns 4.. touch the textured half
+    assert len(buf) > 0 and buf.pixel_N2[:, 0].min() >= 32
+    head = ExpertHead(HeadConfig(64, 32, 0, 1), torch.zeros(1, 3))
+    def localizer(config):
+        return Localizer(SceneMap(encoder=enc.info.to_dict(), short_side=48, experts=[head], config=config), enc)
+    keep_N, pix_M2 = localizer({"map": {"buffer": {"min_cell_std": 4.0}}}).cells(im, 6, 8)
+    keep_hw = keep_N.reshape(6, 8)
+    assert keep_hw[:, 4:].all() and not keep_hw[:, :4].any() and len(pix_M2) == keep_N.sum()
+    assert localizer({}).cells(im, 6, 8)[0].all()
+
+
 def test_cell_centres_opencv_convention():
     c = cell_centers(2, 3, 0.0)
     assert c[0, 0].tolist() == [0.0, 0.0] and c[1, 2].tolist() == [16.0, 8.0]
@@ -227,10 +268,12 @@ def test_decoder_centres_follow_the_camera_count():
 
 
 def test_feature_noise_default_follows_the_capture():
-    """Noise for overlapping walks, none for a handful of photos; an unresolved config is refused."""
+    """Noise for overlapping walks (more at low resolution), none for a handful of photos; an unresolved
+    config is refused."""
     from mace_engine.train.mapping import auto_feature_noise
     from mace_engine.train.trainer import TrainConfig, train_head
 
-    assert auto_feature_noise(160) == 1.0 and auto_feature_noise(7) == 0.0
+    assert auto_feature_noise(160, 120) == 1.0 and auto_feature_noise(640, 240) == 0.3
+    assert auto_feature_noise(7, 480) == 0.0 and auto_feature_noise(7, 120) == 0.0
     with pytest.raises(ValueError, match="feature_noise"):
         train_head(None, None, TrainConfig())

@@ -40,8 +40,6 @@ def routing_accuracy(loc: Localizer, m: SceneMap, capture: Capture, frames_resul
     if len(m.experts) < 2:
         return None
     from mace_engine.data.images import load_frame_image
-    from mace_engine.encoders import cell_centers
-    from mace_engine.localize.pnp import solve_pnp
 
     cams = m.scene["mapping_cameras"]
     pos = np.array([np.array(c["c2w"])[:3, 3] for c in cams])
@@ -54,9 +52,7 @@ def routing_accuracy(loc: Localizer, m: SceneMap, capture: Capture, frames_resul
             ok += 1
             continue
         image, K = load_frame_image(f, m.short_side)
-        feats = loc.encoder(to_tensor(image)[None])[0]
-        pix = cell_centers(*feats.shape[1:], loc.encoder.cell_offset_px).reshape(-1, 2).numpy()
-        alt = solve_pnp(pix, loc.expert_points(feats, want).numpy(), K, image.shape[1], image.shape[0], loc.pnp)
+        alt = loc.solve(image, K, loc.encoder(to_tensor(image)[None])[0], want)
         ok += int(row["inliers"] >= alt.inliers)
     return ok / len(tests)
 

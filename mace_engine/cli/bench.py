@@ -33,6 +33,7 @@ def register(sub) -> None:
     lo.add_argument("--buffer", type=int, default=None)
     lo.add_argument("--short-side", type=int, default=None)
     lo.add_argument("--feature-noise", type=float, default=None)
+    lo.add_argument("--min-cell-std", type=float, default=None, help="texture threshold of the cells (see mace map)")
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
     lo.add_argument("--variants", default=",".join(LOCALIZATION_VARIANTS),
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
@@ -118,6 +119,8 @@ def _map_config(args: argparse.Namespace):
                                 feature_noise=getattr(args, "feature_noise", None))  # None: auto
     buffer = dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
                                  short_side=args.short_side or cfg.buffer.short_side)
+    if getattr(args, "min_cell_std", None) is not None:
+        buffer = dataclasses.replace(buffer, min_cell_std=args.min_cell_std)
     return dataclasses.replace(cfg, train=train, buffer=buffer)
 
 

@@ -36,7 +36,10 @@ def register(sub) -> None:
     p.add_argument("--width", type=int, default=DEFAULTS.width, help="head width")
     p.add_argument("--feature-noise", type=float, default=None,
                    help="feature noise during training, fraction of each channel's spread (GLACE's diffusion); "
-                        "default: 1.0 with 50+ mapping frames, else 0")
+                        "default: 0 under 50 mapping frames, else 1.0 at a short side <= 160 px and 0.3 above")
+    p.add_argument("--min-cell-std", type=float, default=DEFAULTS.buffer.min_cell_std,
+                   help="skip cells whose 8x8 window varies less than this (grey levels 0..255) when mapping and "
+                        f"localizing; 0 keeps every cell (default {DEFAULTS.buffer.min_cell_std:g})")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--seed", type=int, default=0)
     add_read_options(p)
@@ -50,7 +53,7 @@ def config_from_args(args: argparse.Namespace) -> MapConfig:
     experts = 0 if args.experts == "auto" else int(args.experts)
     return MapConfig(encoder=args.encoder, experts=experts, balance=BalanceConfig(enabled=not args.no_balance), decoder_centres=args.decoder_centres,
                      width=args.width, seed=args.seed,
-                     buffer=BufferConfig(size=args.buffer, short_side=short_side),
+                     buffer=BufferConfig(size=args.buffer, short_side=short_side, min_cell_std=args.min_cell_std),
                      train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16, feature_noise=args.feature_noise,
                                        seed=args.seed))
 

@@ -1,7 +1,10 @@
 """Localize one image with a map: encoder -> gate -> ONE expert -> one 3D point per cell -> PnP.
 
 Routing: ``gate`` (MACE; a one-expert map needs none), or ``all`` (Poker: every expert localizes the image
-and the most inliers win; K times the head and RANSAC cost, the baseline MACE is measured against)."""
+and the most inliers win; K times the head and RANSAC cost, the baseline MACE is measured against).
+
+Cells the map was built without (too little texture, ``BufferConfig.min_cell_std``) are left out of PnP
+too, and the inlier ratio of the not-localized guard is over the cells kept."""
 from __future__ import annotations
 
 import time
@@ -11,6 +14,7 @@ import numpy as np
 import torch
 
 from mace_engine.encoders import Encoder, cell_centers
+from mace_engine.encoders.texture import textured_cells
 from mace_engine.localize.pnp import PnPConfig, PnPResult, solve_pnp
 from mace_engine.model.gate import embed, gate_from_state_dict
 from mace_engine.model.mapfile import SceneMap
@@ -45,12 +49,15 @@ class Localizer:
         self.bf16 = bf16
         self.routing = routing
         self.gate = gate_from_state_dict(scene_map.gate["state_dict"]) if scene_map.gate else None
+        # Maps from before the texture filter have no such key: they used every cell.
+        self.min_cell_std = float(scene_map.config.get("map", {}).get("buffer", {}).get("min_cell_std", 0.0))
 
     @torch.no_grad()
-    def route(self, feats_Chw: torch.Tensor) -> tuple[int, float]:
+    def route(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[int, float]:
+        """(expert, the gate's confidence) from the statistics of the kept cells (``keep_N``; all if None)."""
         if self.gate is None:
             return 0, 1.0
-        k, conf = self.gate.route(embed(feats_Chw)[None])
+        k, conf = self.gate.route(embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])
         return int(k[0]), float(conf[0])
 
     @torch.no_grad()
@@ -67,28 +74,39 @@ class Localizer:
         t0 = time.perf_counter()
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
         t1 = time.perf_counter()
-        expert, conf = self.route(feats)
+        expert, conf = self.route(feats, self.cells(image_HW3, *feats.shape[1:])[0] if self.gate else None)
         t2 = time.perf_counter()
         pts_N3 = self.expert_points(feats, expert)
         t3 = time.perf_counter()
         return feats, pts_N3, expert, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1), "head": 1e3 * (t3 - t2),
                                        "confidence": conf}
 
+    def cells(self, image_HW3: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        """The cells PnP uses (bool over the row-major ``(h, w)`` grid: the textured ones, as in mapping) and
+        their pixels ``(M, 2)``, OpenCV convention."""
+        keep_N = textured_cells(image_HW3, self.encoder.cell_offset_px, self.min_cell_std).reshape(-1).numpy()
+        return keep_N, cell_centers(h, w, self.encoder.cell_offset_px).reshape(-1, 2).numpy()[keep_N]
+
+    def solve(self, image_HW3: np.ndarray, K_33: np.ndarray, feats_Chw: torch.Tensor, expert: int,
+              pts_N3: torch.Tensor | None = None) -> PnPResult:
+        """PnP of one expert's scene coordinates (``pts_N3`` when already predicted) on the kept cells."""
+        keep_N, pix_M2 = self.cells(image_HW3, *feats_Chw.shape[1:])
+        pts_N3 = self.expert_points(feats_Chw, expert) if pts_N3 is None else pts_N3
+        H, W = image_HW3.shape[:2]
+        return solve_pnp(pix_M2, pts_N3.numpy()[keep_N], K_33, W, H, self.pnp)
+
     def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
         """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
         t0 = time.perf_counter()
         feats, pts_N3, expert, timings = self.predict(image_HW3)
         conf = timings.pop("confidence")
-        _, h, w = feats.shape
-        H, W = image_HW3.shape[:2]
-        pix_N2 = cell_centers(h, w, self.encoder.cell_offset_px).reshape(-1, 2).numpy()
         t2 = time.perf_counter()
-        res = solve_pnp(pix_N2, pts_N3.numpy(), K_33, W, H, self.pnp)
+        res = self.solve(image_HW3, K_33, feats, expert, pts_N3)
         if self.routing == "all" and len(self.map.experts) > 1:
             for k in range(len(self.map.experts)):
                 if k == expert:
                     continue
-                r = solve_pnp(pix_N2, self.expert_points(feats, k).numpy(), K_33, W, H, self.pnp)
+                r = self.solve(image_HW3, K_33, feats, k)
                 if r.inliers > res.inliers:
                     res, expert = r, k
             conf = float("nan")

@@ -18,9 +18,20 @@ class GateConfig:
     hidden: int = 256
 
 
-def embed(feats_Chw: torch.Tensor) -> torch.Tensor:
-    """(2C,) per-channel mean and standard deviation over the cells (float32)."""
+MIN_EMBED_CELLS = 8
+
+
+def embed(feats_Chw: torch.Tensor, keep_N: torch.Tensor | None = None) -> torch.Tensor:
+    """(2C,) per-channel mean and standard deviation over the cells, or over the kept ones (bool over the
+    row-major grid; every cell when fewer than ``MIN_EMBED_CELLS`` are kept), float32.
+
+    Mapping and localization keep the textured cells (``encoders.texture``): sky and road, whose share of a
+    frame swings with the camera's pitch and yaw, then do not drive the routing. Default town, a 4-expert
+    map's experts, gate retrained on its 640 mapping images: the gate picks the expert Poker's inlier
+    count picks for 73 % of the queries on every cell's statistics, 86 % on the textured cells'."""
     f = feats_Chw.reshape(feats_Chw.shape[0], -1).float()
+    if keep_N is not None and int(keep_N.sum()) >= MIN_EMBED_CELLS:
+        f = f[:, torch.as_tensor(keep_N)]
     return torch.cat([f.mean(dim=1), f.std(dim=1)])
 
 

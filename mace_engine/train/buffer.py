@@ -2,7 +2,7 @@
 pixel, and per view the world-to-camera pose and K (stored once per view, not per cell).
 
 Features are stored in fp16. A cell is kept only when its whole 8x8 block lies inside the source image
-after augmentation.
+after augmentation, and (``min_cell_std`` > 0) when it sees texture (``encoders.texture``).
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from mace_engine.data import Frame
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder, cell_centers
 from mace_engine.encoders.base import STRIDE
+from mace_engine.encoders.texture import textured_cells
 from mace_engine.progress import Progress
 from mace_engine.train.augment import AugmentConfig, augment
 
@@ -31,6 +32,11 @@ class BufferConfig:
     max_passes: int = 200          # cap on augmented passes over the mapping images
     augment: AugmentConfig = AugmentConfig()
     batch_views: int = 4
+    #: Skip cells whose 8x8 window has a grey-level spread (0..255) under this; 0 keeps every cell. The
+    #: localizer skips the same cells (a map records it). One region's expert of the default town (2400
+    #: iterations, no noise), its queries: every cell 99 cm / 3.2 deg, 44 % localized; >= 2: 65 cm / 1.7 deg,
+    #: >= 4: 59 cm / 1.3 deg, both 100 % localized. Real photos' noise keeps almost every cell above 4.
+    min_cell_std: float = 4.0
 
 
 @dataclass
@@ -88,7 +94,7 @@ def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed:
                 image, K, w2c = images[idx]
                 v = augment(image, K, w2c, cfg.augment, rng)
                 f_CHW = encoder(to_tensor(v.image_HW3)[None])[0]
-                keep_hw = valid_cells(v.mask_HW)
+                keep_hw = valid_cells(v.mask_HW) & textured_cells(v.image_HW3, encoder.cell_offset_px, cfg.min_cell_std)
                 h, w = keep_hw.shape
                 f_CHW = f_CHW[:, :h, :w]
                 px_hw2 = cell_centers(h, w, encoder.cell_offset_px)

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from mace_engine.data import Frame
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder
+from mace_engine.encoders.texture import textured_cells
 from mace_engine.model.gate import Gate, embed
 from mace_engine.model.head import ExpertHead
 from mace_engine.progress import Progress
@@ -28,7 +29,8 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class GateTrainConfig:
-    iterations: int = 600
+    # 600 -> 1800 (a few seconds): queries routed as Poker would route them 86 -> 88 % (default town)
+    iterations: int = 1800
     batch: int = 64
     lr: float = 1e-3
     target_clamp_px: float = 10.0
@@ -37,13 +39,15 @@ class GateTrainConfig:
 
 
 @torch.no_grad()
-def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int) -> torch.Tensor:
-    """(F, 2C) gate inputs of the mapping images at the working resolution (no augmentation)."""
+def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int, min_cell_std: float = 0.0) -> torch.Tensor:
+    """(F, 2C) gate inputs of the mapping images at the working resolution (no augmentation), over the
+    cells with at least ``min_cell_std`` of texture, as the localizer computes them."""
     out = []
     with Progress("gate embeddings", len(frames)) as bar:
         for i, f in enumerate(frames):
             image, _ = load_frame_image(f, short_side)
-            out.append(embed(encoder(to_tensor(image)[None])[0]))
+            keep_N = textured_cells(image, encoder.cell_offset_px, min_cell_std).reshape(-1)
+            out.append(embed(encoder(to_tensor(image)[None])[0], keep_N))
             bar.update_to(i + 1)
     return torch.stack(out)
 

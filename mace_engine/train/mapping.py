@@ -73,15 +73,28 @@ def decoder_centres(centers_N3: np.ndarray, n: int, seed: int) -> torch.Tensor:
 
 
 NOISE_MIN_FRAMES = 50
+LOW_RES_SHORT_SIDE = 160
 
 
-def auto_feature_noise(n_frames: int) -> float:
-    """The default feature noise: 1.0 for walks of ``NOISE_MIN_FRAMES`` or more overlapping mapping frames,
-    0 for a handful of wide-baseline photos. Measured: on the synthetic walks (160 and 640 frames) noise 1.0
-    is what pins depth (tiny queries 9.5 m -> 1.2 m); on Strecha's 5-7 photos it only corrupts the
-    features (6000 iterations, noise 1.0 vs the earlier noise-free maps: Herz-Jesus 17.3 vs 6.3 cm,
-    entry 22.3 vs 9.5 cm; fountain at width 256: 4.7 vs 3.7 cm)."""
-    return 1.0 if n_frames >= NOISE_MIN_FRAMES else 0.0
+def auto_feature_noise(n_frames: int, short_side: int) -> float:
+    """The default feature noise (a fraction of each channel's spread), from the capture:
+
+    - 0 for fewer than ``NOISE_MIN_FRAMES`` mapping photos: on Strecha's 5-7 wide-baseline photos it only
+      corrupts the features (6000 iterations, noise 1.0 vs none: Herz-Jesus 17.3 vs 6.3 cm, entry 22.3 vs
+      9.5 cm).
+    - 1.0 for walks at a working short side of ``LOW_RES_SHORT_SIDE`` px or less: the tiny scene (160
+      frames at 120 px, 1000 iterations, cells >= 4 grey levels) localizes its queries to 23.6 m without
+      noise, 3.8 m with 0.5 and 1.8 m with 1.0.
+    - 0.3 for walks at higher resolution: one region's expert of the default town (160 frames at 240 px,
+      2400 iterations, cells >= 4 grey levels) localizes that region's queries to 59 cm / 1.3 deg
+      without noise, 37 cm / 1.1 deg with 0.3 and 57 cm / 1.5 deg with 0.6; at 1.0 the town's experts did
+      not even fit their mapping frames (4 m off).
+    Why resolution matters is a guess: a cell at 120 px covers four times the scene of one at 240 px and
+    its features change more between neighbouring views, so it takes more noise to make the head map them
+    to one point."""
+    if n_frames < NOISE_MIN_FRAMES:
+        return 0.0
+    return 1.0 if short_side <= LOW_RES_SHORT_SIDE else 0.3
 
 
 def working_short_side(frames, short_side: int) -> int:
@@ -95,8 +108,9 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     frames = capture.split("train")
     cfg = replace(cfg, buffer=replace(cfg.buffer, short_side=working_short_side(frames, cfg.buffer.short_side)))
     if cfg.train.feature_noise is None:
-        cfg = replace(cfg, train=replace(cfg.train, feature_noise=auto_feature_noise(len(frames))))
-        log.info("feature noise %.1f (auto, %d mapping frames)", cfg.train.feature_noise, len(frames))
+        noise = auto_feature_noise(len(frames), cfg.buffer.short_side)
+        cfg = replace(cfg, train=replace(cfg.train, feature_noise=noise))
+        log.info("feature noise %.1f (auto: %d mapping frames at %d px)", noise, len(frames), cfg.buffer.short_side)
     positions = capture.camera_centers("train")
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)
@@ -148,7 +162,7 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     heads = [_train_expert(encoder, buf, positions, np.nonzero(labels == k)[0], cfg, per_expert, stats, k)
              for k in range(K)]
     t = time.perf_counter()
-    emb = image_embeddings(encoder, frames, cfg.buffer.short_side)
+    emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
     rows_F = rows_per_frame(buf, len(frames))
     losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed)
     target = losses.argmin(dim=1)

@@ -1,0 +1,70 @@
+"""One region's expert of the default town, the cheap proxy for MACE's experts (3-8 min a run).
+
+usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S}']
+
+K-means the mapping cameras into 4 regions (as ``mace map --experts 4``), trains one expert on region
+CLUSTER's buffer cells, and localizes every 8th of that region's mapping frames and the queries whose
+nearest mapping camera lies in it. Prints one ``RESULT {json}`` line: % localized, % within 25 cm / 2 deg,
+% within 50 cm / 5 deg, medians (cm / deg) of RANSAC's poses before the guard, median inlier ratio. The
+buffer (2M cells, ~290 MB) is cached under ~/.cache/mace/region_sweep per texture threshold. docs/results/region_sweep_default.jsonl
+holds the runs quoted in the README. Without ``min_std`` every cell is used (the pre-filter behaviour).
+"""
+import json, logging, sys, time
+from dataclasses import replace
+from pathlib import Path
+import numpy as np, torch
+from mace_engine.data import load_capture
+from mace_engine.encoders import make_encoder
+from mace_engine.train.buffer import BufferConfig, build_buffer, TrainingBuffer
+from mace_engine.train.partition import partition_cameras
+from mace_engine.train.mapping import MapConfig, _train_expert, working_short_side
+from mace_engine.train.trainer import TrainConfig
+from mace_engine.model.mapfile import SceneMap
+from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.metrics import pose_errors
+from mace_engine.data.images import load_frame_image
+logging.basicConfig(level=logging.INFO, format="%(message)s")
+DATA = Path.home() / ".cache/mace/synth/default-seed0-v4"  # mace synth default (spec v4)
+cap = load_capture(DATA)
+frames = cap.split("train"); queries = cap.split("test")
+pos = cap.camera_centers("train")
+labels, _ = partition_cameras(pos, 4, 0)
+enc = make_encoder("xfeat")
+short = working_short_side(frames, 480)
+extra = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
+min_std = float(extra.get("min_std", 0.0))
+cache = Path.home() / ".cache/mace/region_sweep"
+cache.mkdir(parents=True, exist_ok=True)
+bufp = cache / (f"buf_{min_std:g}.pt" if min_std else "buf.pt")
+if bufp.exists():
+    buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
+else:
+    buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std), seed=0)
+    torch.save(buf.__dict__, bufp)
+C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
+cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noise, **extra.get("train", {})),
+                buffer=replace(BufferConfig(), short_side=short))
+ids = np.nonzero(labels == C)[0]
+t0 = time.perf_counter()
+head = _train_expert(enc, buf, pos, ids, cfg, its, {}, 0)
+t_train = time.perf_counter() - t0
+m = SceneMap(encoder=enc.info.to_dict(), short_side=short, experts=[head], config={"map": {"buffer": {"min_cell_std": min_std}}})
+loc = Localizer(m, enc)
+qpos = np.array([q.c2w_44[:3, 3] for q in queries])
+near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]
+def run(fs):
+    out = []
+    for f in fs:
+        im, K = load_frame_image(f, short)
+        r = loc.localize(im, K)
+        e = pose_errors(f.c2w_44, r.pnp.estimate_c2w_44) if r.pnp.estimate_c2w_44 is not None else (np.inf, np.inf)
+        out.append((r.pnp.localized, e[0] * 100, e[1], r.pnp.inlier_ratio))
+    a = np.array(out, dtype=float)
+    ok = a[:, 0] > 0
+    return {"n": len(a), "loc": 100 * ok.mean(), "in25": 100 * np.mean(ok & (a[:, 1] <= 25) & (a[:, 2] <= 2)),
+            "in50": 100 * np.mean((a[:, 1] <= 50) & (a[:, 2] <= 5)),
+            "med_cm": float(np.median(a[:, 1])), "med_deg": float(np.median(a[:, 2])), "ratio": float(np.median(a[:, 3]))}
+mres = run([frames[i] for i in ids[::8]])
+qres = run([q for q, n in zip(queries, near) if n == C])
+print("RESULT", json.dumps({"C": C, "its": its, "noise": noise, "width": width, "extra": extra, "train_s": round(t_train),
+                            "map": mres, "query": qres}))
