@@ -88,9 +88,10 @@ class Localizer:
         return keep_N, cell_centers(h, w, self.encoder.cell_offset_px).reshape(-1, 2).numpy()[keep_N]
 
     def solve(self, image_HW3: np.ndarray, K_33: np.ndarray, feats_Chw: torch.Tensor, expert: int,
-              pts_N3: torch.Tensor | None = None) -> PnPResult:
-        """PnP of one expert's scene coordinates (``pts_N3`` when already predicted) on the kept cells."""
-        keep_N, pix_M2 = self.cells(image_HW3, *feats_Chw.shape[1:])
+              pts_N3: torch.Tensor | None = None, cells: tuple[np.ndarray, np.ndarray] | None = None) -> PnPResult:
+        """PnP of one expert's scene coordinates (``pts_N3`` when already predicted) on the kept cells
+        (``cells``: ``self.cells()`` of this image when already computed)."""
+        keep_N, pix_M2 = self.cells(image_HW3, *feats_Chw.shape[1:]) if cells is None else cells
         pts_N3 = self.expert_points(feats_Chw, expert) if pts_N3 is None else pts_N3
         H, W = image_HW3.shape[:2]
         return solve_pnp(pix_M2, pts_N3.numpy()[keep_N], K_33, W, H, self.pnp)
@@ -101,12 +102,13 @@ class Localizer:
         feats, pts_N3, expert, timings = self.predict(image_HW3)
         conf = timings.pop("confidence")
         t2 = time.perf_counter()
-        res = self.solve(image_HW3, K_33, feats, expert, pts_N3)
+        cells = self.cells(image_HW3, *feats.shape[1:])  # once for every expert Poker runs
+        res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
         if self.routing == "all" and len(self.map.experts) > 1:
             for k in range(len(self.map.experts)):
                 if k == expert:
                     continue
-                r = self.solve(image_HW3, K_33, feats, k)
+                r = self.solve(image_HW3, K_33, feats, k, cells=cells)
                 if r.inliers > res.inliers:
                     res, expert = r, k
             conf = float("nan")
