@@ -35,6 +35,6 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("maps") / "tiny.mace"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "map", str(tiny_scene), "-o", str(out),
                         "--iterations", "1000", "--buffer", "150000", "--short-side", "120"],
-                       capture_output=True, text=True, timeout=900)
+                       capture_output=True, text=True, timeout=3600)  # ~2 min on 2 AMX cores, ~17 on 2 AVX2 cores (float32)
     assert r.returncode == 0, r.stderr[-2000:]
     return out

@@ -14,7 +14,7 @@ from mace_engine.train.balance import BalanceConfig, Balancer, gumbel_weights
 from mace_engine.train.partition import auto_experts, partition_cameras
 
 
-def mace(*args, timeout=900):
+def mace(*args, timeout=1800):
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", *map(str, args)],
                        capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -24,7 +24,9 @@ def mace(*args, timeout=900):
 @pytest.fixture(scope="module")
 def k2_map(tiny_scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("mace") / "k2.mace"
-    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000")
+    # Batch 1280: these tests check routing and formats, not accuracy, and a float32 step of 5120 cells takes
+    # ~1 s on 2 AVX2 cores (routing here: 100 % of training images to their best expert, 3.3 min).
+    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280")
     return out
 
 
@@ -89,8 +91,11 @@ def test_gate_state_dict_describes_itself():
 def test_mace_map_routes_saves_and_loads(k2_map):
     from mace_engine.model.mapfile import load_map
 
+    from mace_engine.precision import bf16_is_native
+
     m = load_map(k2_map)
     assert len(m.experts) == 2 and m.gate is not None
+    assert m.config["map"]["train"]["bf16"] is bf16_is_native()  # auto precision, resolved and recorded
     r = m.stats["routing"]
     # the gate routes training frames to the expert that explains them best (or their own region)
     assert max(r["target_accuracy"], r["cluster_accuracy"]) > 0.9, r

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from mace_engine.model.head import ExpertHead, HeadConfig
+from mace_engine.precision import bf16_is_native
 from mace_engine.train.loss import reprojection_loss
 
 
@@ -31,6 +32,15 @@ def _step_time(head: ExpertHead, opt, feats_NC, pixel_N2, w2c_N34, K_N33, bf16: 
     return (time.perf_counter() - t) / reps
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), platform.processor())
+    except OSError:
+        return platform.processor()
+
+
 def run_head_step(batch: int = 5120, width: int = 512, channels: int = 64, reps: int = 10) -> dict:
     torch.manual_seed(0)
     head = ExpertHead(HeadConfig(channels, width, 1, 50), torch.randn(50, 3))
@@ -51,4 +61,6 @@ def run_head_step(batch: int = 5120, width: int = 512, channels: int = 64, reps:
         r["speedup_vs_matmul_fp32"] = base / r["ms_per_step"]
     return {"benchmark": "head-step", "batch": batch, "width": width, "channels": channels,
             "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+            "cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "bf16_native": bf16_is_native(),
             "torch": torch.__version__, "rows": rows}

@@ -13,6 +13,7 @@ from mace_engine.localize.evaluate import evaluate, write_pose_lines
 from mace_engine.localize.localizer import ROUTINGS, Localizer
 from mace_engine.localize.pnp import PnPConfig
 from mace_engine.model.mapfile import load_map
+from mace_engine.precision import PRECISIONS, bf16_from_precision
 
 
 def add_pnp_options(p: argparse.ArgumentParser) -> None:
@@ -22,6 +23,8 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-inlier-ratio", type=float, default=d.min_inlier_ratio,
                    help="smaller share of cells as inliers: not localized")
     p.add_argument("--encoder-path", default=None, help="another path to the map's encoder weights (ace:PATH)")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="expert inference precision: auto = bf16 only where the CPU has it natively")
     p.add_argument("--routing", default="gate", choices=ROUTINGS,
                    help="gate: the map's gate picks one expert (MACE); all: every expert tries, most inliers win (Poker)")
 
@@ -30,7 +33,8 @@ def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
     return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers,
-                                          min_inlier_ratio=args.min_inlier_ratio), routing=args.routing)
+                                          min_inlier_ratio=args.min_inlier_ratio),
+                     bf16=bf16_from_precision(args.precision), routing=args.routing)
 
 
 def register(sub) -> None:

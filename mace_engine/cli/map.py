@@ -7,6 +7,7 @@ from pathlib import Path
 from mace_engine.cli.common import add_read_options, read_options
 from mace_engine.data import load_capture
 from mace_engine.errors import MaceError
+from mace_engine.precision import PRECISIONS, bf16_from_precision
 from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.buffer import BufferConfig
 from mace_engine.train.mapping import MapConfig, build_map
@@ -40,7 +41,10 @@ def register(sub) -> None:
     p.add_argument("--min-cell-std", type=float, default=DEFAULTS.buffer.min_cell_std,
                    help="skip cells whose 8x8 window varies less than this (grey levels 0..255) when mapping and "
                         f"localizing; 0 keeps every cell (default {DEFAULTS.buffer.min_cell_std:g})")
-    p.add_argument("--no-bf16", action="store_true", help="train in float32")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
+                        "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
+    p.add_argument("--no-bf16", action="store_true", help=argparse.SUPPRESS)  # old spelling of --precision fp32
     p.add_argument("--seed", type=int, default=0)
     add_read_options(p)
     p.set_defaults(func=run)
@@ -54,7 +58,8 @@ def config_from_args(args: argparse.Namespace) -> MapConfig:
     return MapConfig(encoder=args.encoder, experts=experts, balance=BalanceConfig(enabled=not args.no_balance), decoder_centres=args.decoder_centres,
                      width=args.width, seed=args.seed,
                      buffer=BufferConfig(size=args.buffer, short_side=short_side, min_cell_std=args.min_cell_std),
-                     train=TrainConfig(iterations=args.iterations, batch=args.batch, bf16=not args.no_bf16, feature_noise=args.feature_noise,
+                     train=TrainConfig(iterations=args.iterations, batch=args.batch, feature_noise=args.feature_noise,
+                                       bf16=False if args.no_bf16 else bf16_from_precision(args.precision),
                                        seed=args.seed))
 
 

@@ -18,6 +18,7 @@ from mace_engine.encoders.texture import textured_cells
 from mace_engine.localize.pnp import PnPConfig, PnPResult, solve_pnp
 from mace_engine.model.gate import embed, gate_from_state_dict
 from mace_engine.model.mapfile import SceneMap
+from mace_engine.precision import resolve_bf16
 from mace_engine.train.buffer import to_tensor
 
 ROUTINGS = ("gate", "all")
@@ -39,14 +40,14 @@ class LocalizeResult:
 
 
 class Localizer:
-    def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool = True,
+    def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool | None = None,
                  routing: str = "gate"):
         if routing not in ROUTINGS:
             raise ValueError(f"routing must be one of {ROUTINGS}, got {routing!r}")
         self.map = scene_map
         self.encoder = encoder
         self.pnp = pnp
-        self.bf16 = bf16
+        self.bf16 = resolve_bf16(bf16)  # None: native bf16 only (mace_engine.precision)
         self.routing = routing
         self.gate = gate_from_state_dict(scene_map.gate["state_dict"]) if scene_map.gate else None
         # Maps from before the texture filter have no such key: they used every cell.
@@ -71,15 +72,21 @@ class Localizer:
         """Encoder features ``(C, h, w)``, the routed expert's scene coordinates per cell ``(h * w, 3)``
         (world frame, row-major over the cell grid), the expert index and stage timings (ms, with the
         gate's confidence under ``"confidence"``)."""
+        feats, _, pts_N3, expert, timings = self._forward(image_HW3)
+        return feats, pts_N3, expert, timings
+
+    def _forward(self, image_HW3: np.ndarray):
+        """``predict``'s outputs plus the kept cells (``cells()``), computed once for the gate and for PnP."""
         t0 = time.perf_counter()
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
+        cells = self.cells(image_HW3, *feats.shape[1:])
         t1 = time.perf_counter()
-        expert, conf = self.route(feats, self.cells(image_HW3, *feats.shape[1:])[0] if self.gate else None)
+        expert, conf = self.route(feats, cells[0] if self.gate else None)
         t2 = time.perf_counter()
         pts_N3 = self.expert_points(feats, expert)
         t3 = time.perf_counter()
-        return feats, pts_N3, expert, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1), "head": 1e3 * (t3 - t2),
-                                       "confidence": conf}
+        return feats, cells, pts_N3, expert, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1),
+                                              "head": 1e3 * (t3 - t2), "confidence": conf}
 
     def cells(self, image_HW3: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
         """The cells PnP uses (bool over the row-major ``(h, w)`` grid: the textured ones, as in mapping) and
@@ -99,10 +106,10 @@ class Localizer:
     def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
         """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
         t0 = time.perf_counter()
-        feats, pts_N3, expert, timings = self.predict(image_HW3)
+        with torch.no_grad():
+            feats, cells, pts_N3, expert, timings = self._forward(image_HW3)  # cells: once, for every expert
         conf = timings.pop("confidence")
         t2 = time.perf_counter()
-        cells = self.cells(image_HW3, *feats.shape[1:])  # once for every expert Poker runs
         res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
         if self.routing == "all" and len(self.map.experts) > 1:
             for k in range(len(self.map.experts)):

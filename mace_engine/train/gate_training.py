@@ -19,6 +19,7 @@ from mace_engine.encoders import Encoder
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.model.gate import Gate, embed
 from mace_engine.model.head import ExpertHead
+from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer, to_tensor
@@ -61,9 +62,10 @@ def rows_per_frame(buf: TrainingBuffer, n_frames: int) -> list[torch.Tensor]:
 
 @torch.no_grad()
 def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[torch.Tensor], clamp_px: float,
-                  cells: int, seed: int = 0, bf16: bool = True) -> torch.Tensor:
+                  cells: int, seed: int = 0, bf16: bool | None = None) -> torch.Tensor:
     """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells."""
     gen = torch.Generator().manual_seed(seed)
+    bf16 = resolve_bf16(bf16)
     out = torch.full((len(rows_F), len(experts)), float("inf"))
     with Progress("gate targets", len(rows_F)) as bar:
         for i, rows in enumerate(rows_F):

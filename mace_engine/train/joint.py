@@ -13,6 +13,7 @@ import torch
 
 from mace_engine.model.gate import Gate
 from mace_engine.model.head import ExpertHead
+from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer
@@ -33,7 +34,7 @@ class JointConfig:
     lr_experts: float = 2e-5
     lr_gate: float = 1e-4  # small: the soft mixture otherwise pulls routing onto a few generalist experts
     clamp_px: float = 3.0
-    bf16: bool = True
+    bf16: bool | None = None  # None: native bf16 only (mace_engine.precision)
     feature_noise: float = 0.0
     hard: bool = True
     seed: int = 0
@@ -56,6 +57,7 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
     opt = torch.optim.AdamW(params)
     frames_ok = torch.tensor([i for i, r in enumerate(rows_F) if len(r) > 0])
     std_C = feature_spread(buf) if cfg.feature_noise > 0 else None
+    bf16 = resolve_bf16(cfg.bf16)
     hist = []
     for e in experts:
         e.train()
@@ -69,7 +71,7 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
             feats = buf.feats_NC[rows].float()
             if std_C is not None:
                 feats = feats + cfg.feature_noise * std_C * torch.randn(feats.shape, generator=gen)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 preds_KN3 = torch.stack([e.points(feats).float() for e in experts])
             pred_N3 = torch.einsum("nk,knc->nc", alpha_NK, preds_KN3)
             view = buf.view_N[rows]

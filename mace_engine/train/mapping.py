@@ -23,6 +23,7 @@ from mace_engine.model.gate import Gate, GateConfig
 from mace_engine.model.head import ExpertHead, HeadConfig
 from mace_engine.model.kmeans import kmeans
 from mace_engine.model.mapfile import SceneMap, save_map
+from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
 from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
@@ -111,6 +112,9 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
         noise = auto_feature_noise(len(frames), cfg.buffer.short_side)
         cfg = replace(cfg, train=replace(cfg.train, feature_noise=noise))
         log.info("feature noise %.1f (auto: %d mapping frames at %d px)", noise, len(frames), cfg.buffer.short_side)
+    # Resolved once, so the map records the precision it was trained in.
+    cfg = replace(cfg, train=replace(cfg.train, bf16=resolve_bf16(cfg.train.bf16)))
+    log.info("training in %s", describe(cfg.train.bf16))
     positions = capture.camera_centers("train")
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)
@@ -164,7 +168,8 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     t = time.perf_counter()
     emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
     rows_F = rows_per_frame(buf, len(frames))
-    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed)
+    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed,
+                           cfg.train.bf16)
     target = losses.argmin(dim=1)
     gate = Gate(GateConfig(channels=emb.shape[1] // 2, experts=K))
     balancer = Balancer(gate.bias_K, cfg.balance)
@@ -179,7 +184,8 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     # The joint phase moves the experts (and can pull the soft router toward a few generalists): refit the
     # gate to what the final experts explain best, experts frozen, with ALF-LB as before.
     t = time.perf_counter()
-    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed + 1)
+    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed + 1,
+                           cfg.train.bf16)
     target = losses.argmin(dim=1)
     gate_hist += train_gate(gate, emb, target, replace(cfg.gate, seed=cfg.seed + 1, iterations=cfg.gate.iterations // 2),
                             balancer, cfg.balance.tau)

@@ -1,5 +1,5 @@
 """Train one expert head on a buffer with ACE's recipe: AdamW, one-cycle LR, reprojection loss,
-bf16 autocast on CPU (see ``mace bench head-step`` for what it buys on this machine)."""
+bf16 autocast on CPUs that multiply bf16 natively (``mace_engine.precision``; ``mace bench head-step``)."""
 from __future__ import annotations
 
 import logging
@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import torch
 
 from mace_engine.model.head import ExpertHead
+from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.buffer import TrainingBuffer
 from mace_engine.train.loss import LossConfig, reprojection_loss, soft_clamp_width
@@ -24,7 +25,7 @@ class TrainConfig:
     batch: int = 5120
     lr_max: float = 5e-3
     lr_start: float = 5e-4
-    bf16: bool = True
+    bf16: bool | None = None  # None: bf16 where the CPU has it natively, else float32
     seed: int = 0
     #: Gaussian noise added to the input features, as a fraction of each channel's spread in the buffer
     #: (GLACE's feature diffusion): a head that cannot memorise exact features must map a point's
@@ -60,6 +61,7 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
                                                 div_factor=cfg.lr_max / cfg.lr_start, pct_start=0.25,
                                                 cycle_momentum=False)
     std_C = feature_spread(buf, rows) if cfg.feature_noise > 0 else None
+    bf16 = resolve_bf16(cfg.bf16)
     head.train()
     out = TrainLog()
     perm = rows[torch.randperm(len(rows), generator=gen)]
@@ -76,7 +78,7 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
             feats_NC = buf.feats_NC[idx].float()
             if cfg.feature_noise > 0:
                 feats_NC = feats_NC + cfg.feature_noise * std_C * torch.randn(feats_NC.shape, generator=gen)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 pred_N3 = head.points(feats_NC)
             loss, valid = reprojection_loss(pred_N3.float(), buf.pixel_N2[idx], buf.w2c_V34[view], buf.K_V33[view],
                                             clamp, cfg.loss)
