@@ -39,10 +39,15 @@ def bf16_from_precision(precision: str) -> bool | None:
     return None if precision == "auto" else precision == "bf16"
 
 
+def torch_cpu_capability() -> str:
+    """The vector ISA torch dispatches to here (e.g. ``AVX2``, ``AVX512``)."""
+    return torch.backends.cpu.get_cpu_capability()
+
+
 def describe(bf16: bool) -> str:
     """For logs: the precision and why."""
     native = bf16_is_native()
-    cap = torch.backends.cpu.get_cpu_capability()
+    cap = torch_cpu_capability()
     if bf16:
         return f"bf16 autocast ({'native' if native else 'EMULATED, slow'} on this CPU, {cap})"
     return f"float32 ({'bf16 would be native here' if native else f'no native bf16 on this CPU, {cap}'})"

@@ -75,8 +75,17 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {'yes' if s['gate'] else 'no'}\n"
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
           f"{s['unit']}; working short side {s['short_side']} px\n"
-          f"mapping  {s['mapping_s'] or 0:.0f} s")
+          f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}")
     return 0
+
+
+def _training_line(config: dict) -> str:
+    """``, 6000 iterations in float32`` from a map's recorded config (older maps lack the precision)."""
+    train = config.get("map", {}).get("train", {})
+    if "iterations" not in train:
+        return ""
+    precision = {True: " in bf16", False: " in float32"}.get(train.get("bf16"), "")
+    return f", {train['iterations']} iterations{precision}"
 
 
 def _splat_info(path: Path, as_json: bool) -> int:

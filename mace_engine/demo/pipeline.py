@@ -23,6 +23,7 @@ from mace_engine.demo.report import write_report
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
+from mace_engine.precision import bf16_is_native, torch_cpu_capability
 from mace_engine.splat.pipeline import SplatJob, evenly, mapping_views, run_splat
 from mace_engine.splat.train import SplatConfig
 from mace_engine.splat.views import make_view
@@ -84,6 +85,11 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     t0 = time.time()
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
+    if not bf16_is_native():
+        # The README's demo times were measured with native bf16 (AMX): say up front why this run is slower.
+        log.warning("this CPU has no native bf16 (%s): the maps train in float32; expect mapping to take far "
+                    "longer than the README's times (a training step: 76 ms in bf16 on 2 AMX cores, 0.95 s in "
+                    "float32 on 2 AVX2 cores; `mace bench head-step` measures this machine)", torch_cpu_capability())
     scene = generate(SynthConfig(preset=cfg.preset, seed=cfg.seed))
     capture = load_capture(scene)
     timings["scene_s"] = time.time() - t0

@@ -75,6 +75,7 @@ class Localizer:
         feats, _, pts_N3, expert, timings = self._forward(image_HW3)
         return feats, pts_N3, expert, timings
 
+    @torch.no_grad()
     def _forward(self, image_HW3: np.ndarray):
         """``predict``'s outputs plus the kept cells (``cells()``), computed once for the gate and for PnP."""
         t0 = time.perf_counter()
@@ -106,8 +107,7 @@ class Localizer:
     def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
         """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
         t0 = time.perf_counter()
-        with torch.no_grad():
-            feats, cells, pts_N3, expert, timings = self._forward(image_HW3)  # cells: once, for every expert
+        feats, cells, pts_N3, expert, timings = self._forward(image_HW3)  # cells: once, for every expert
         conf = timings.pop("confidence")
         t2 = time.perf_counter()
         res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
