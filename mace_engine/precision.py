@@ -8,11 +8,8 @@ bf16 16 s vs fp32 0.95 s (17x slower). So the default (``None``) is bf16 only wh
 from __future__ import annotations
 
 import functools
-import logging
 
 import torch
-
-log = logging.getLogger(__name__)
 
 PRECISIONS = ("auto", "bf16", "fp32")
 

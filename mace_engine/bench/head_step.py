@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from mace_engine.model.head import ExpertHead, HeadConfig
-from mace_engine.precision import bf16_is_native
+from mace_engine.precision import bf16_is_native, torch_cpu_capability
 from mace_engine.train.loss import reprojection_loss
 
 
@@ -61,6 +61,6 @@ def run_head_step(batch: int = 5120, width: int = 512, channels: int = 64, reps:
         r["speedup_vs_matmul_fp32"] = base / r["ms_per_step"]
     return {"benchmark": "head-step", "batch": batch, "width": width, "channels": channels,
             "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-            "cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_model": cpu_model(), "cpu_capability": torch_cpu_capability(),
             "bf16_native": bf16_is_native(),
             "torch": torch.__version__, "rows": rows}
