@@ -34,7 +34,9 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("maps") / "tiny.mace"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "map", str(tiny_scene), "-o", str(out),
-                        "--iterations", "1000", "--buffer", "150000", "--short-side", "120"],
-                       capture_output=True, text=True, timeout=3600)  # ~2 min on 2 AMX cores, ~17 on 2 AVX2 cores (float32)
+                        "--iterations", "1000", "--buffer", "150000", "--short-side", "120", "--width", "256"],
+                       capture_output=True, text=True, timeout=3600)
+    # Width 256, not the default 512: a quarter of the head's multiply-adds, 5 min instead of 17 on 2 AVX2
+    # cores (float32), and on this scene as good (README, "Head width"); it also loads a non-default width.
     assert r.returncode == 0, r.stderr[-2000:]
     return out

@@ -22,7 +22,7 @@ def mace(*args, timeout=600):
 def test_info_on_a_map(tiny_map):
     r = mace("info", str(tiny_map))
     assert r.returncode == 0, r.stderr
-    assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 512" in r.stdout
+    assert "xfeat" in r.stdout and "MB" in r.stdout and "1 x head width 256" in r.stdout
     from mace_engine.precision import bf16_is_native
 
     assert ("1000 iterations in bf16" if bf16_is_native() else "1000 iterations in float32") in r.stdout, r.stdout
@@ -57,8 +57,8 @@ def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):
 
 def test_tiny_map_localizes_most_queries(tiny_map, tiny_scene, tmp_path):
     """The query walk (1.2 m beside the mapping walk, looking 10 degrees further out) on a map trained for
-    1000 iterations at 160x120: loose bounds a random or broken map fails by far (measured at 400
-    iterations: 62 % localized, median 4.1 m / 11.8 deg; at 1500: 88 %, 1.2 m / 6.7 deg)."""
+    1000 iterations at 160x120, width 256: loose bounds a random or broken map fails by far (measured:
+    87.5 % localized, median 1.65 m / 7.4 deg; batch 1280 at width 512: 69 %, unguarded 3.6 m / 8.1 deg)."""
     out = tmp_path / "eval.json"
     r = mace("eval", str(tiny_map), str(tiny_scene), "--split", "test", "--json", str(out))
     assert r.returncode == 0, r.stderr

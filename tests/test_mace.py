@@ -24,9 +24,11 @@ def mace(*args, timeout=1800):
 @pytest.fixture(scope="module")
 def k2_map(tiny_scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("mace") / "k2.mace"
-    # Batch 1280: these tests check routing and formats, not accuracy, and a float32 step of 5120 cells takes
-    # ~1 s on 2 AVX2 cores (routing here: 100 % of training images to their best expert, 3.3 min).
-    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280")
+    # Batch 1280 and width 256: these tests check routing and formats, not accuracy, and a float32 step of
+    # 5120 cells at width 512 takes ~1 s on 2 AVX2 cores (routing here: 100 % of training images to their
+    # best expert, 95.6 % to their cluster; 80 s on 2 AVX2 cores).
+    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
+         "--width", "256")
     return out
 
 
