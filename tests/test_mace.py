@@ -129,3 +129,26 @@ def test_localization_bench_rejects_unknown_variants(tmp_path):
 
     with pytest.raises(MaceError, match="MACE w/o ALF-LB"):
         run_localization_bench(tmp_path, MapConfig(), 2, variants=("ACE", "MACE w/o balance"))
+
+
+def test_localization_bench_end_to_end(tiny_scene, tmp_path):
+    """``mace bench localization`` on a tiny budget: one run maps ACE and MACE, evaluates Poker on MACE's
+    experts, and writes the issue's JSON rows, the Markdown table and the routing figure."""
+    out = tmp_path / "bench.json"
+    md, png = tmp_path / "bench.md", tmp_path / "routing.png"
+    mace("bench", "localization", tiny_scene, "--experts", "2", "--variants", "ACE,MACE", "--iterations", "60",
+         "--batch", "1024", "--width", "64", "--buffer", "30000", "--json", out, "--markdown", md, "--figure", png)
+    data = json.loads(out.read_text())
+    assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
+    assert data["precision"] in ("bf16", "fp32")
+    rows = {r["method"]: r for r in data["rows"]}
+    assert set(rows) == {"ACE", "MACE", "Poker"}
+    need = {"method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
+            "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min"}
+    assert all(need <= r.keys() for r in rows.values())
+    assert rows["ACE"]["experts"] == 1 and rows["MACE"]["experts"] == rows["Poker"]["experts"] == 2
+    # Poker runs both experts, MACE one plus the gate: same map, about twice the weights per query
+    assert rows["MACE"]["map_mb"] == rows["Poker"]["map_mb"]
+    assert rows["MACE"]["active_mb"] < rows["Poker"]["active_mb"] < 2.1 * rows["MACE"]["active_mb"]
+    assert 0.0 <= rows["MACE"]["routing_accuracy"] <= 1.0 and rows["ACE"]["routing_accuracy"] is None
+    assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

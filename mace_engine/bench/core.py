@@ -14,6 +14,7 @@ from mace_engine.encoders import make_encoder
 from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.structure_baseline import StructureConfig, evaluate_structure
+from mace_engine.precision import resolve_bf16
 from mace_engine.train.mapping import MapConfig, build_map
 
 COLUMNS = ["dataset", "method", "median_t_cm", "median_r_deg", "pct_5cm_5deg", "pct_10cm_5deg", "pct_25cm_2deg",
@@ -50,5 +51,7 @@ def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (5
             r = evaluate_structure(capture, StructureConfig(short_side=cfg.buffer.short_side))
             rows.append(_row(name, "structure-based (SIFT + triangulation + PnP)", r["summary"], mapping_s=r["build_s"]))
     return {"benchmark": "core", "machine": platform.processor() or platform.machine(),
-            "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "buffer": cfg.buffer.size,
+            "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
+            "width": cfg.width,
+            "precision": "bf16" if resolve_bf16(cfg.train.bf16) else "fp32", "buffer": cfg.buffer.size,
             "short_side": cfg.buffer.short_side, "rows": rows}

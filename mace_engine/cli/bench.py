@@ -6,6 +6,7 @@ from pathlib import Path
 
 from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.bench.report import write_report
+from mace_engine.precision import PRECISIONS, bf16_from_precision
 
 
 def register(sub) -> None:
@@ -18,9 +19,7 @@ def register(sub) -> None:
     h.set_defaults(func=run_head_step)
     c = bsub.add_parser("core", help="one expert with/without the position decoder vs a structure-based baseline")
     c.add_argument("data", type=Path, nargs="+", help="dataset folders")
-    c.add_argument("--iterations", type=int, default=None)
-    c.add_argument("--buffer", type=int, default=None)
-    c.add_argument("--short-side", type=int, default=None)
+    _map_options(c)
     c.add_argument("--centres", default="50,1", help="decoder centre counts to compare (default 50,1)")
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
     c.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the maps in (<dataset>_N<centres>.mace)")
@@ -29,11 +28,7 @@ def register(sub) -> None:
     lo = bsub.add_parser("localization", help="ACE, Poker, MACE and its ablations on one capture (the paper's table)")
     lo.add_argument("data", type=Path)
     lo.add_argument("--experts", type=int, default=4)
-    lo.add_argument("--iterations", type=int, default=None)
-    lo.add_argument("--buffer", type=int, default=None)
-    lo.add_argument("--short-side", type=int, default=None)
-    lo.add_argument("--feature-noise", type=float, default=None)
-    lo.add_argument("--min-cell-std", type=float, default=None, help="texture threshold of the cells (see mace map)")
+    _map_options(lo)
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
     lo.add_argument("--variants", default=",".join(LOCALIZATION_VARIANTS),
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
@@ -59,6 +54,18 @@ def register(sub) -> None:
     r.set_defaults(func=run_raster)
 
 
+def _map_options(p: argparse.ArgumentParser) -> None:
+    """The mapping knobs every map of a bench shares (unset: ``mace map``'s defaults)."""
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None, help="cells per iteration")
+    p.add_argument("--buffer", type=int, default=None)
+    p.add_argument("--short-side", type=int, default=None)
+    p.add_argument("--width", type=int, default=None, help="head width")
+    p.add_argument("--feature-noise", type=float, default=None)
+    p.add_argument("--min-cell-std", type=float, default=None, help="texture threshold of the cells (see mace map)")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS, help="training precision (see mace map)")
+
+
 def _outputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--markdown", type=Path, default=None)
@@ -74,22 +81,14 @@ def run_head_step(args: argparse.Namespace) -> int:
 
 
 def run_core(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from mace_engine.bench.core import COLUMNS, run_core as bench
-    from mace_engine.train.mapping import MapConfig
 
-    cfg = MapConfig()
-    if args.iterations:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=args.iterations))
-    if args.buffer or args.short_side:
-        cfg = dataclasses.replace(cfg, buffer=dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
-                                                                  short_side=args.short_side or cfg.buffer.short_side))
+    cfg = _map_config(args)
     data = bench(args.data, cfg, tuple(int(c) for c in args.centres.split(",")), not args.no_structure,
                  keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
-                       f"Localization core: {data['iterations']} iterations, buffer {data['buffer']}, "
-                       f"short side {data['short_side']}"))
+                       f"Localization core: {data['iterations']} iterations of {data['batch']} cells, "
+                       f"buffer {data['buffer']}, short side {data['short_side']}, width {data['width']}"))
     return 0
 
 
@@ -116,12 +115,13 @@ def _map_config(args: argparse.Namespace):
 
     cfg = MapConfig()
     train = dataclasses.replace(cfg.train, iterations=args.iterations or cfg.train.iterations,
-                                feature_noise=getattr(args, "feature_noise", None))  # None: auto
+                                batch=args.batch or cfg.train.batch, feature_noise=args.feature_noise,  # None: auto
+                                bf16=bf16_from_precision(args.precision))
     buffer = dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
                                  short_side=args.short_side or cfg.buffer.short_side)
-    if getattr(args, "min_cell_std", None) is not None:
+    if args.min_cell_std is not None:
         buffer = dataclasses.replace(buffer, min_cell_std=args.min_cell_std)
-    return dataclasses.replace(cfg, train=train, buffer=buffer)
+    return dataclasses.replace(cfg, train=train, buffer=buffer, width=args.width or cfg.width)
 
 
 def run_localization(args: argparse.Namespace) -> int:
@@ -130,7 +130,8 @@ def run_localization(args: argparse.Namespace) -> int:
     data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure,
                                   tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
-                       f"Localization: {args.data} ({data['iterations']} iterations, K = {args.experts})"))
+                       f"Localization: {args.data} ({data['iterations']} iterations of {data['batch']} cells, "
+                       f"width {data['width']}, K = {args.experts})"))
     return 0
 
 
