@@ -37,6 +37,7 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
                         "--iterations", "1000", "--buffer", "150000", "--short-side", "120", "--width", "256"],
                        capture_output=True, text=True, timeout=3600)
     # Width 256, not the default 512: a quarter of the head's multiply-adds, 5 min instead of 17 on 2 AVX2
-    # cores (float32), and on this scene as good (README, "Head width"); it also loads a non-default width.
+    # cores (float32), and on this scene within the accuracy test's bounds by 1.9x over 3 seeds, if somewhat
+    # worse than 512 (README, "Head width"); it also loads a non-default width.
     assert r.returncode == 0, r.stderr[-2000:]
     return out
