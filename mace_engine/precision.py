@@ -29,6 +29,11 @@ def resolve_bf16(requested: bool | None) -> bool:
     return bf16_is_native() if requested is None else bool(requested)
 
 
+def precision_name(requested: bool | None) -> str:
+    """``"bf16"`` or ``"fp32"``: what a config's ``bf16`` field resolves to here (for reports)."""
+    return "bf16" if resolve_bf16(requested) else "fp32"
+
+
 def bf16_from_precision(precision: str) -> bool | None:
     """CLI ``--precision auto|bf16|fp32`` -> the configs' ``bf16`` field (None = auto)."""
     if precision not in PRECISIONS:

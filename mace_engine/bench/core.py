@@ -14,7 +14,7 @@ from mace_engine.encoders import make_encoder
 from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.structure_baseline import StructureConfig, evaluate_structure
-from mace_engine.precision import resolve_bf16
+from mace_engine.precision import precision_name
 from mace_engine.train.mapping import MapConfig, build_map
 
 COLUMNS = ["dataset", "method", "median_t_cm", "median_r_deg", "pct_5cm_5deg", "pct_10cm_5deg", "pct_25cm_2deg",
@@ -53,5 +53,5 @@ def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (5
     return {"benchmark": "core", "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
             "width": cfg.width,
-            "precision": "bf16" if resolve_bf16(cfg.train.bf16) else "fp32", "buffer": cfg.buffer.size,
+            "precision": precision_name(cfg.train.bf16), "buffer": cfg.buffer.size,
             "short_side": cfg.buffer.short_side, "rows": rows}

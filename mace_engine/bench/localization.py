@@ -19,7 +19,7 @@ from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import SceneMap
-from mace_engine.precision import resolve_bf16
+from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.buffer import to_tensor
 from mace_engine.train.mapping import MapConfig, build_map
@@ -105,7 +105,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
             "width": cfg.width,
-            "precision": "bf16" if resolve_bf16(cfg.train.bf16) else "fp32", "experts": experts,
+            "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
