@@ -3,23 +3,38 @@ without Blender's event loop; operators only start them and poll."""
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from pathlib import Path
 
 from .assets import cameras as cams_mod
 from .engine import EngineJob
 
+_TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; discard_output removes them
+
 
 def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
                    intrinsics: str | None = None, out: str | None = None) -> tuple[EngineJob, str]:
-    """``mace localize`` in the background; returns the job and the poses.json it will write."""
-    out = out or str(Path(tempfile.mkdtemp(prefix="mace-localize-")) / "poses.json")
+    """``mace localize`` in the background; returns the job and the poses.json it will write (in a temporary
+    folder unless ``out`` is given: call ``discard_output`` once it is read)."""
+    if out is None:
+        folder = tempfile.mkdtemp(prefix="mace-localize-")
+        _TEMP_DIRS.add(folder)
+        out = str(Path(folder) / "poses.json")
     args = ["localize", map_path, *images, "-o", out]
     if intrinsics:
         args += ["--intrinsics", intrinsics]
     elif focal:
         args += ["--focal", str(focal)]  # neither: the engine reads each photo's EXIF focal length
     return EngineJob(python, args), out
+
+
+def discard_output(poses_json: str) -> None:
+    """Remove the temporary folder ``start_localize`` made for ``poses_json``; a path the caller chose stays."""
+    folder = str(Path(poses_json).parent)
+    if folder in _TEMP_DIRS:
+        shutil.rmtree(folder, ignore_errors=True)
+        _TEMP_DIRS.discard(folder)
 
 
 def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str]]:

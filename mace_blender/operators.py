@@ -88,6 +88,13 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
         job, out = _RUNNING["job"], _RUNNING["out"]
         _RUNNING.clear()
         props.running, props.cancel_requested = False, False
+        try:
+            return self._report(context, state, job, out)
+        finally:
+            jobs.discard_output(out)  # the cameras are in the scene now; the temporary poses.json is not needed
+
+    def _report(self, context, state, job, out):
+        props = context.scene.mace
         if state == "cancelled":
             props.status = "cancelled"
             self.report({"WARNING"}, "localization cancelled; the scene is unchanged")

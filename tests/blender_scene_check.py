@@ -78,6 +78,13 @@ out["localize_progress"] = job.fraction
 r2, _ = jobs.read_localized(poses)
 out["localized"] = sum(r.localized for r in r2)
 out["queried"] = len(r2)
+jobs.discard_output(poses)
+out["temp_output_removed"] = not Path(poses).parent.exists()
+kept = work / "kept" / "poses.json"
+kept.parent.mkdir()
+kept.write_text("{}")
+jobs.discard_output(str(kept))  # a path the caller chose is never removed
+out["chosen_output_kept"] = kept.exists()
 
 # cancel: the subprocess dies, no collection is added, no poses.json appears
 n_coll = len(bpy.data.collections)
@@ -87,6 +94,7 @@ job.cancel()
 out["cancel_state"] = job.poll()
 out["cancel_returncode"] = job.proc.returncode
 out["cancel_left_output"] = Path(poses).exists()
+jobs.discard_output(poses)
 out["collections_unchanged"] = len(bpy.data.collections) == n_coll
 
 # mapping cameras operator

@@ -145,6 +145,7 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert res["localize_progress"] == 1.0
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
+    assert res["temp_output_removed"] and res["chosen_output_kept"]  # no mace-localize-* folder left in /tmp
     assert res["mapping_cameras"] > 0 and res["render_written"]
     assert (work / "scene_workbench.png").stat().st_size > 1000
 

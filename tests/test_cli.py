@@ -65,15 +65,19 @@ def test_demo_report_lists_the_localized_queries():
 
 @pytest.mark.parametrize("bench", ["core", "localization"])
 def test_bench_mapping_options_reach_every_map(bench):
-    """The knobs of ``mace map`` that a bench passes to all its maps; unset ones keep map's defaults."""
-    from mace_engine.cli.bench import _map_config
+    """The knobs of ``mace map`` that a bench passes to all its maps; unset ones keep map's defaults, and
+    the same arguments give ``mace map`` the same config."""
+    from mace_engine.cli.common import mapping_config
+    from mace_engine.cli.map import config_from_args
     from mace_engine.train.mapping import MapConfig
 
     parser = build_parser()
-    args = parser.parse_args(["bench", bench, "DATA", "--iterations", "7", "--batch", "1280", "--width", "256",
-                              "--buffer", "9000", "--short-side", "96", "--precision", "fp32", "--min-cell-std", "4"])
-    cfg = _map_config(args)
+    knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
+             "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3"]
+    cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
-    assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0
-    default = _map_config(parser.parse_args(["bench", bench, "DATA"]))
+    assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5
+    assert cfg.seed == cfg.train.seed == 3
+    assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
+    default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))
     assert default == MapConfig() and default.train.bf16 is None  # None: bf16 where native

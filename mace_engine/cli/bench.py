@@ -6,7 +6,7 @@ from pathlib import Path
 
 from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.bench.report import write_report
-from mace_engine.precision import PRECISIONS, bf16_from_precision
+from mace_engine.cli.common import add_mapping_options, mapping_config
 
 
 def register(sub) -> None:
@@ -19,7 +19,7 @@ def register(sub) -> None:
     h.set_defaults(func=run_head_step)
     c = bsub.add_parser("core", help="one expert with/without the position decoder vs a structure-based baseline")
     c.add_argument("data", type=Path, nargs="+", help="dataset folders")
-    _map_options(c)
+    add_mapping_options(c)
     c.add_argument("--centres", default="50,1", help="decoder centre counts to compare (default 50,1)")
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
     c.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the maps in (<dataset>_N<centres>.mace)")
@@ -28,7 +28,7 @@ def register(sub) -> None:
     lo = bsub.add_parser("localization", help="ACE, Poker, MACE and its ablations on one capture (the paper's table)")
     lo.add_argument("data", type=Path)
     lo.add_argument("--experts", type=int, default=4)
-    _map_options(lo)
+    add_mapping_options(lo)
     lo.add_argument("--figure", type=Path, default=None, help="PNG: cameras by routed expert + usage histogram")
     lo.add_argument("--variants", default=",".join(LOCALIZATION_VARIANTS),
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
@@ -54,18 +54,6 @@ def register(sub) -> None:
     r.set_defaults(func=run_raster)
 
 
-def _map_options(p: argparse.ArgumentParser) -> None:
-    """The mapping knobs every map of a bench shares (unset: ``mace map``'s defaults)."""
-    p.add_argument("--iterations", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None, help="cells per iteration")
-    p.add_argument("--buffer", type=int, default=None)
-    p.add_argument("--short-side", type=int, default=None)
-    p.add_argument("--width", type=int, default=None, help="head width")
-    p.add_argument("--feature-noise", type=float, default=None)
-    p.add_argument("--min-cell-std", type=float, default=None, help="texture threshold of the cells (see mace map)")
-    p.add_argument("--precision", default="auto", choices=PRECISIONS, help="training precision (see mace map)")
-
-
 def _outputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--markdown", type=Path, default=None)
@@ -83,7 +71,7 @@ def run_head_step(args: argparse.Namespace) -> int:
 def run_core(args: argparse.Namespace) -> int:
     from mace_engine.bench.core import COLUMNS, run_core as bench
 
-    cfg = _map_config(args)
+    cfg = mapping_config(args)
     data = bench(args.data, cfg, tuple(int(c) for c in args.centres.split(",")), not args.no_structure,
                  keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
@@ -108,26 +96,10 @@ def run_raster(args: argparse.Namespace) -> int:
     return 0
 
 
-def _map_config(args: argparse.Namespace):
-    import dataclasses
-
-    from mace_engine.train.mapping import MapConfig
-
-    cfg = MapConfig()
-    train = dataclasses.replace(cfg.train, iterations=args.iterations or cfg.train.iterations,
-                                batch=args.batch or cfg.train.batch, feature_noise=args.feature_noise,  # None: auto
-                                bf16=bf16_from_precision(args.precision))
-    buffer = dataclasses.replace(cfg.buffer, size=args.buffer or cfg.buffer.size,
-                                 short_side=args.short_side or cfg.buffer.short_side)
-    if args.min_cell_std is not None:
-        buffer = dataclasses.replace(buffer, min_cell_std=args.min_cell_std)
-    return dataclasses.replace(cfg, train=train, buffer=buffer, width=args.width or cfg.width)
-
-
 def run_localization(args: argparse.Namespace) -> int:
     from mace_engine.bench.localization import COLUMNS, run_localization_bench
 
-    data = run_localization_bench(args.data, _map_config(args), args.experts, args.figure,
+    data = run_localization_bench(args.data, mapping_config(args), args.experts, args.figure,
                                   tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations of {data['batch']} cells, "

@@ -17,3 +17,49 @@ def add_read_options(p: argparse.ArgumentParser) -> None:
 
 def read_options(args: argparse.Namespace) -> ReadOptions:
     return ReadOptions(test_every=args.test_every, undistort=not args.no_undistort)
+
+
+def add_mapping_options(p: argparse.ArgumentParser) -> None:
+    """The mapping knobs of ``mace map``, shared with the benches (which pass them to every map they build).
+
+    Defaults are ``MapConfig()``'s; ``--short-side`` and ``--feature-noise`` default to None (chosen from the
+    capture when the map is built)."""
+    from mace_engine.precision import PRECISIONS
+    from mace_engine.train.mapping import MapConfig
+
+    d = MapConfig()
+    p.add_argument("--iterations", type=int, default=d.train.iterations,
+                   help=f"training iterations (default {d.train.iterations})")
+    p.add_argument("--batch", type=int, default=d.train.batch, help=f"cells per iteration (default {d.train.batch})")
+    p.add_argument("--buffer", type=int, default=d.buffer.size,
+                   help=f"training buffer size in cells (default {d.buffer.size})")
+    p.add_argument("--short-side", type=int, default=None,
+                   help=f"working resolution: short image side in pixels (default {d.buffer.short_side}, "
+                        "or the photos' own when smaller: upsampling adds no detail)")
+    p.add_argument("--width", type=int, default=d.width, help=f"head width (default {d.width})")
+    p.add_argument("--feature-noise", type=float, default=None,
+                   help="feature noise during training, fraction of each channel's spread (GLACE's diffusion); "
+                        "default: 0 under 50 mapping frames, else 1.0 at a short side <= 160 px and 0.3 above")
+    p.add_argument("--min-cell-std", type=float, default=d.buffer.min_cell_std,
+                   help="skip cells whose 8x8 window varies less than this (grey levels 0..255) when mapping and "
+                        f"localizing; 0 keeps every cell (default {d.buffer.min_cell_std:g})")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
+                        "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"training seed (default {d.seed})")
+
+
+def mapping_config(args: argparse.Namespace):
+    """A ``MapConfig`` from ``add_mapping_options``' arguments; every other field keeps its default."""
+    import dataclasses
+
+    from mace_engine.precision import bf16_from_precision
+    from mace_engine.train.mapping import MapConfig
+
+    d = MapConfig()
+    bf16 = False if getattr(args, "no_bf16", False) else bf16_from_precision(args.precision)
+    train = dataclasses.replace(d.train, iterations=args.iterations, batch=args.batch,
+                                feature_noise=args.feature_noise, bf16=bf16, seed=args.seed)  # noise None: auto
+    buffer = dataclasses.replace(d.buffer, size=args.buffer, short_side=args.short_side or d.buffer.short_side,
+                                 min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
+    return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, seed=args.seed)
