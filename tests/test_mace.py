@@ -90,6 +90,26 @@ def test_gate_state_dict_describes_itself():
     assert torch.equal(h.bias_K, g.bias_K) and h.cfg.experts == 3 and h.cfg.hidden == 32
 
 
+def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
+    """The gate also trains on the buffer's augmented views: each view's input is ``embed`` over exactly its
+    own cells, views with too few cells are left out, and the rows of all views cover the buffer once."""
+    from mace_engine.model.gate import MIN_EMBED_CELLS
+    from mace_engine.train.buffer import TrainingBuffer
+    from mace_engine.train.gate_training import rows_per_view, view_embeddings
+
+    gen = torch.Generator().manual_seed(0)
+    view_N = torch.tensor([2] * 12 + [0] * 9 + [1] * 3 + [2] * 4)  # view 1 has too few cells; rows interleaved
+    feats = (torch.randn(len(view_N), 16, generator=gen) + view_N[:, None]).half()
+    buf = TrainingBuffer(feats, torch.zeros(len(view_N), 2), view_N, torch.zeros(3, 3, 4), torch.zeros(3, 3, 3),
+                         torch.tensor([0, 0, 1]))
+    rows_V = rows_per_view(buf)
+    assert sorted(torch.cat(rows_V).tolist()) == list(range(len(view_N)))
+    assert all(bool((view_N[r] == v).all()) for v, r in enumerate(rows_V))
+    emb, idx = view_embeddings(buf, rows_V)
+    assert idx.tolist() == [0, 2] and 3 < MIN_EMBED_CELLS and emb.shape == (2, 32)
+    torch.testing.assert_close(emb[1], embed(feats[view_N == 2].float().T))
+
+
 def test_mace_map_routes_saves_and_loads(k2_map):
     from mace_engine.model.mapfile import load_map
 
@@ -98,6 +118,8 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     m = load_map(k2_map)
     assert len(m.experts) == 2 and m.gate is not None
     assert m.config["map"]["train"]["bf16"] is bf16_is_native()  # auto precision, resolved and recorded
+    assert m.config["map"]["gate"]["augmented_views"] is True
+    assert len(m.gate["targets"]) == len(m.scene["mapping_cameras"])  # the images' targets, not the views'
     r = m.stats["routing"]
     # the gate routes training frames to the expert that explains them best (or their own region)
     assert max(r["target_accuracy"], r["cluster_accuracy"]) > 0.9, r

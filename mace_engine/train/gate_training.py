@@ -17,7 +17,7 @@ from mace_engine.data import Frame
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder
 from mace_engine.encoders.texture import textured_cells
-from mace_engine.model.gate import Gate, embed
+from mace_engine.model.gate import MIN_EMBED_CELLS, Gate, embed
 from mace_engine.model.head import ExpertHead
 from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
@@ -36,6 +36,11 @@ class GateTrainConfig:
     lr: float = 1e-3
     target_clamp_px: float = 10.0
     cells_per_image: int = 512
+    # Train on the buffer's augmented views (scale, rotation, brightness) as well as the mapping images: the
+    # queries are seen from other places and angles. Default town, one K = 4 map (width 256, 4000
+    # iterations), 120 queries: the gate picks Poker's expert for 81 % -> 92 %, 69 % -> 79 % localized,
+    # median 3.5 -> 2.7-2.9 m (Poker's 2.7 m); scripts/gate_study.py.
+    augmented_views: bool = True
     seed: int = 0
 
 
@@ -58,6 +63,23 @@ def rows_per_frame(buf: TrainingBuffer, n_frames: int) -> list[torch.Tensor]:
     order = torch.argsort(frame_N, stable=True)
     counts = torch.bincount(frame_N, minlength=n_frames)
     return list(torch.split(order, counts.tolist()))
+
+
+def rows_per_view(buf: TrainingBuffer) -> list[torch.Tensor]:
+    """The buffer rows of each augmented view (``build_buffer`` keeps every valid, textured cell of a view,
+    but the last view's may be cut short)."""
+    order = torch.argsort(buf.view_N, stable=True)
+    return list(torch.split(order, torch.bincount(buf.view_N, minlength=len(buf.w2c_V34)).tolist()))
+
+
+@torch.no_grad()
+def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V', 2C) gate inputs of the augmented views with at least ``MIN_EMBED_CELLS`` cells (their cells are
+    the ones the localizer would keep in that image) and the indices of those views (V',)."""
+    ok_V = torch.tensor([len(r) >= MIN_EMBED_CELLS for r in rows_V], dtype=torch.bool)
+    idx = torch.nonzero(ok_V).squeeze(1)
+    emb = [embed(buf.feats_NC[rows_V[v]].float().T) for v in idx.tolist()]
+    return (torch.stack(emb) if emb else torch.zeros(0, 2 * buf.feats_NC.shape[1])), idx
 
 
 @torch.no_grad()

@@ -27,7 +27,7 @@ from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
 from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
-                                             train_gate)
+                                             rows_per_view, train_gate, view_embeddings)
 from mace_engine.train.joint import JointConfig, train_joint
 from mace_engine.train.partition import auto_experts, partition_cameras
 from mace_engine.train.trainer import TrainConfig, train_head
@@ -169,12 +169,11 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     t = time.perf_counter()
     emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
     rows_F = rows_per_frame(buf, len(frames))
-    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed,
-                           cfg.train.bf16)
-    target = losses.argmin(dim=1)
+    gate_data = _GateData(heads, buf, emb, rows_F, cfg.gate, cfg.train.bf16)
+    target = gate_data.targets(cfg.seed)
     gate = Gate(GateConfig(channels=emb.shape[1] // 2, experts=K))
     balancer = Balancer(gate.bias_K, cfg.balance)
-    gate_hist = train_gate(gate, emb, target, replace(cfg.gate, seed=cfg.seed), balancer, cfg.balance.tau)
+    gate_hist = train_gate(gate, gate_data.emb, target, replace(cfg.gate, seed=cfg.seed), balancer, cfg.balance.tau)
     stats["gate_s"] = time.perf_counter() - t
     t = time.perf_counter()
     joint_its = max(0, round(cfg.joint_fraction * cfg.train.iterations / K))
@@ -185,11 +184,11 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     # The joint phase moves the experts (and can pull the soft router toward a few generalists): refit the
     # gate to what the final experts explain best, experts frozen, with ALF-LB as before.
     t = time.perf_counter()
-    losses = expert_losses(heads, buf, rows_F, cfg.gate.target_clamp_px, cfg.gate.cells_per_image, cfg.seed + 1,
-                           cfg.train.bf16)
-    target = losses.argmin(dim=1)
-    gate_hist += train_gate(gate, emb, target, replace(cfg.gate, seed=cfg.seed + 1, iterations=cfg.gate.iterations // 2),
+    target = gate_data.targets(cfg.seed + 1)
+    gate_hist += train_gate(gate, gate_data.emb, target, replace(cfg.gate, seed=cfg.seed + 1,
+                                                                  iterations=cfg.gate.iterations // 2),
                             balancer, cfg.balance.tau)
+    target = target[:len(frames)]  # the mapping images' own targets, for the stats and the map
     stats["gate_refit_s"] = time.perf_counter() - t
     routed, conf = gate.route(emb)
     stats["routing"] = {"target_accuracy": float((routed == target).float().mean()),
@@ -202,6 +201,26 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     gate_info = {"state_dict": gate.state_dict(), "balance": cfg.balance.enabled, "tau": cfg.balance.tau,
                  "history": {"gate": gate_hist, "joint": joint_hist}, "targets": target.tolist()}
     return heads, gate_info, routed.numpy()
+
+
+class _GateData:
+    """The gate's training samples: the mapping images, then (``GateTrainConfig.augmented_views``) the
+    buffer's augmented views; targets from the experts as they are when ``targets`` is called."""
+
+    def __init__(self, heads, buf: TrainingBuffer, emb_F2C: torch.Tensor, rows_F: list, cfg: GateTrainConfig,
+                 bf16: bool | None):
+        self.heads, self.buf, self.cfg, self.bf16, self.rows = heads, buf, cfg, bf16, list(rows_F)
+        self.emb = emb_F2C
+        if cfg.augmented_views:
+            rows_V = rows_per_view(buf)
+            emb_V, idx = view_embeddings(buf, rows_V)
+            self.emb = torch.cat([emb_F2C, emb_V])
+            self.rows += [rows_V[v] for v in idx.tolist()]
+
+    def targets(self, seed: int) -> torch.Tensor:
+        """(F + V',) index of the expert with the lowest reprojection loss on each sample's cells."""
+        return expert_losses(self.heads, self.buf, self.rows, self.cfg.target_clamp_px, self.cfg.cells_per_image,
+                             seed, self.bf16).argmin(dim=1)
 
 
 def _jsonable(d):

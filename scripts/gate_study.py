@@ -1,0 +1,95 @@
+"""Offline gate study on a K-expert map: every test query is localized by every expert once, then gates
+trained on the mapping images only, on a fresh buffer's augmented views only, or on both (what build_map
+does since GateTrainConfig.augmented_views) are scored on those same results: how often the gate picks
+Poker's expert, and the routed pose errors.
+
+    .venv/bin/python scripts/gate_study.py MAP.mace DATA [QUERY_SCALE=1.0] [BUFFER_CELLS]
+"""
+import logging
+import sys
+import time
+
+import numpy as np
+import torch
+from dataclasses import replace
+from mace_engine.data import load_capture
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders import encoder_from_info
+from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.metrics import pose_errors
+from mace_engine.model.mapfile import load_map
+from mace_engine.model.gate import Gate, GateConfig, embed
+from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
+from mace_engine.train.augment import AugmentConfig
+from mace_engine.train.balance import Balancer, BalanceConfig
+from mace_engine.train.gate_training import GateTrainConfig, image_embeddings, rows_per_frame, expert_losses, train_gate
+
+logging.basicConfig(level=logging.INFO)
+map_path, data = sys.argv[1:3]
+scale = float(sys.argv[3]) if len(sys.argv) > 3 else 1.0
+m = load_map(map_path); enc = encoder_from_info(m.encoder, None)
+cap = load_capture(data)
+frames, tests = cap.split("train"), cap.split("test")
+K = len(m.experts)
+loc = Localizer(m, enc)
+t0 = time.time()
+# 1. every query x every expert
+Q = len(tests)
+inl = np.zeros((Q, K)); te = np.full((Q, K), np.inf); re = np.full((Q, K), np.inf); locd = np.zeros((Q, K), bool)
+qemb = []
+for i, f in enumerate(tests):
+    img, Kq = load_frame_image(f, int(round(m.short_side * scale)))
+    feats = enc(to_tensor(img)[None])[0]
+    cells = loc.cells(img, *feats.shape[1:])
+    qemb.append(embed(feats, torch.from_numpy(cells[0])))
+    for k in range(K):
+        r = loc.solve(img, Kq, feats, k, cells=cells)
+        inl[i, k] = r.inliers; locd[i, k] = r.localized
+        if r.localized:
+            te[i, k], re[i, k] = pose_errors(f.c2w_44, r.c2w_44)
+qemb = torch.stack(qemb)
+print(f"queries x experts: {time.time()-t0:.0f} s", flush=True)
+poker = inl.argmax(1)
+
+def score(name, k_Q):
+    t, r = te[np.arange(Q), k_Q], re[np.arange(Q), k_Q]
+    print(f"{name:28s} agree-with-Poker {100*np.mean(k_Q==poker):5.1f}%  loc {100*np.mean(np.isfinite(t)):5.1f}%  "
+          f"median {100*np.median(t):6.1f} cm / {np.median(r):.2f} deg  25cm/2deg {100*np.mean((t<.25)&(r<2)):5.1f}%  "
+          f"usage {np.bincount(k_Q, minlength=K).tolist()}", flush=True)
+
+score("Poker (most inliers)", poker)
+score("oracle (least t error)", np.argmin(np.where(np.isfinite(te), te, 1e9), 1))
+from mace_engine.model.gate import gate_from_state_dict
+g0 = gate_from_state_dict(m.gate["state_dict"])
+score("map's gate", g0.route(qemb)[0].numpy())
+# 2. training data: frames (as build_map) and augmented views from a fresh buffer
+bcfg = m.config["map"]["buffer"]
+bcfg = BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])})
+if len(sys.argv) > 4:
+    bcfg = replace(bcfg, size=int(sys.argv[4]))
+t0 = time.time()
+buf = build_buffer(enc, frames, bcfg, seed=1)
+print(f"buffer {time.time()-t0:.0f} s, {len(buf.w2c_V34)} views", flush=True)
+emb_F = image_embeddings(enc, frames, m.short_side, bcfg.min_cell_std)
+rows_F = rows_per_frame(buf, len(frames))
+gcfg = GateTrainConfig()
+loss_F = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0)
+# per view: embedding over its buffer cells (all its textured, valid cells), target from the same cells
+V = len(buf.w2c_V34)
+order = torch.argsort(buf.view_N, stable=True)
+rows_V = list(torch.split(order, torch.bincount(buf.view_N, minlength=V).tolist()))
+emb_V = torch.stack([embed(buf.feats_NC[r].float().T) if len(r) >= 8 else torch.zeros(emb_F.shape[1]) for r in rows_V])
+okV = torch.tensor([len(r) >= 8 for r in rows_V])
+t0 = time.time()
+loss_V = expert_losses(m.experts, buf, rows_V, gcfg.target_clamp_px, gcfg.cells_per_image, 0)
+print(f"view targets {time.time()-t0:.0f} s", flush=True)
+tF, tV = loss_F.argmin(1), loss_V.argmin(1)
+print("targets: frames", np.bincount(tF.numpy(), minlength=K).tolist(), "views", np.bincount(tV[okV].numpy(), minlength=K).tolist())
+for name, E, T in [("frames", emb_F, tF), ("views", emb_V[okV], tV[okV]),
+                   ("frames+views", torch.cat([emb_F, emb_V[okV]]), torch.cat([tF, tV[okV]]))]:
+    for it in (1800, 6000):
+        torch.manual_seed(0)
+        g = Gate(GateConfig(channels=E.shape[1] // 2, experts=K))
+        bal = Balancer(g.bias_K, BalanceConfig())
+        train_gate(g, E, T, replace(gcfg, iterations=it), bal, 1.0)
+        score(f"gate on {name} ({it} its)", g.route(qemb)[0].numpy())
