@@ -22,7 +22,8 @@ from mace_engine.model.gate import Gate, GateConfig, embed
 from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
 from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.balance import Balancer, BalanceConfig
-from mace_engine.train.gate_training import GateTrainConfig, image_embeddings, rows_per_frame, expert_losses, train_gate
+from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
+                                             rows_per_view, train_gate, view_embeddings)
 
 logging.basicConfig(level=logging.INFO)
 map_path, data = sys.argv[1:3]
@@ -74,19 +75,15 @@ emb_F = image_embeddings(enc, frames, m.short_side, bcfg.min_cell_std)
 rows_F = rows_per_frame(buf, len(frames))
 gcfg = GateTrainConfig()
 loss_F = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0)
-# per view: embedding over its buffer cells (all its textured, valid cells), target from the same cells
-V = len(buf.w2c_V34)
-order = torch.argsort(buf.view_N, stable=True)
-rows_V = list(torch.split(order, torch.bincount(buf.view_N, minlength=V).tolist()))
-emb_V = torch.stack([embed(buf.feats_NC[r].float().T) if len(r) >= 8 else torch.zeros(emb_F.shape[1]) for r in rows_V])
-okV = torch.tensor([len(r) >= 8 for r in rows_V])
+rows_V = rows_per_view(buf)
+emb_V, idx = view_embeddings(buf, rows_V)
+rows_V = [rows_V[v] for v in idx.tolist()]
 t0 = time.time()
 loss_V = expert_losses(m.experts, buf, rows_V, gcfg.target_clamp_px, gcfg.cells_per_image, 0)
 print(f"view targets {time.time()-t0:.0f} s", flush=True)
 tF, tV = loss_F.argmin(1), loss_V.argmin(1)
-print("targets: frames", np.bincount(tF.numpy(), minlength=K).tolist(), "views", np.bincount(tV[okV].numpy(), minlength=K).tolist())
-for name, E, T in [("frames", emb_F, tF), ("views", emb_V[okV], tV[okV]),
-                   ("frames+views", torch.cat([emb_F, emb_V[okV]]), torch.cat([tF, tV[okV]]))]:
+print("targets: frames", np.bincount(tF.numpy(), minlength=K).tolist(), "views", np.bincount(tV.numpy(), minlength=K).tolist())
+for name, E, T in [("frames", emb_F, tF), ("views", emb_V, tV), ("frames+views", torch.cat([emb_F, emb_V]), torch.cat([tF, tV]))]:
     for it in (1800, 6000):
         torch.manual_seed(0)
         g = Gate(GateConfig(channels=E.shape[1] // 2, experts=K))

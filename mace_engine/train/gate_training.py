@@ -58,18 +58,20 @@ def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int, min
     return torch.stack(out)
 
 
+def _rows_by(index_N: torch.Tensor, n: int) -> list[torch.Tensor]:
+    """Buffer rows grouped by ``index_N`` (values in 0..n-1), one tensor per value, in row order."""
+    order = torch.argsort(index_N, stable=True)
+    return list(torch.split(order, torch.bincount(index_N, minlength=n).tolist()))
+
+
 def rows_per_frame(buf: TrainingBuffer, n_frames: int) -> list[torch.Tensor]:
-    frame_N = buf.frame_V[buf.view_N]
-    order = torch.argsort(frame_N, stable=True)
-    counts = torch.bincount(frame_N, minlength=n_frames)
-    return list(torch.split(order, counts.tolist()))
+    return _rows_by(buf.frame_V[buf.view_N], n_frames)
 
 
 def rows_per_view(buf: TrainingBuffer) -> list[torch.Tensor]:
     """The buffer rows of each augmented view (``build_buffer`` keeps every valid, textured cell of a view,
     but the last view's may be cut short)."""
-    order = torch.argsort(buf.view_N, stable=True)
-    return list(torch.split(order, torch.bincount(buf.view_N, minlength=len(buf.w2c_V34)).tolist()))
+    return _rows_by(buf.view_N, len(buf.w2c_V34))
 
 
 @torch.no_grad()
