@@ -1,12 +1,18 @@
 """Offline gate study on a K-expert map: every test query is localized by every expert once, then gates
-trained on the mapping images only, on a fresh buffer's augmented views only, or on both (what build_map
-does since GateTrainConfig.augmented_views) are scored on those same results: how often the gate picks
-Poker's expert, and the routed pose errors.
+trained on the mapping images only, on a buffer's augmented views only, or on both (what build_map does
+since GateTrainConfig.augmented_views) are scored on those same results: how often the gate picks Poker's
+expert, and the routed pose errors.
 
-    .venv/bin/python scripts/gate_study.py MAP.mace DATA [QUERY_SCALE=1.0] [BUFFER_CELLS]
+    .venv/bin/python scripts/gate_study.py MAP.mace DATA [--query-scale 1.0] [--buffer-cells N]
+        [--buffer-seed 1] [--iterations 1800,6000] [--seeds 1]
+
+``--buffer-seed``: the map's own seed (0 by default) rebuilds the very buffer the pipeline trained on; 1
+(the default, as in docs/results/gate_study_town_w256.txt) a fresh one. ``--seeds N`` > 1 also trains the
+frames + views gate from N initialisations per iteration count, and continues the map's own gate for
+half the steps from N seeds (the spread of one gate training).
 """
+import argparse
 import logging
-import sys
 import time
 
 import numpy as np
@@ -18,18 +24,26 @@ from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.metrics import pose_errors
 from mace_engine.model.mapfile import load_map
-from mace_engine.model.gate import Gate, GateConfig, embed
+from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
 from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
 from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.balance import Balancer, BalanceConfig
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
                                              rows_per_view, train_gate, view_embeddings)
 
+ap = argparse.ArgumentParser()
+ap.add_argument("map")
+ap.add_argument("data")
+ap.add_argument("--query-scale", type=float, default=1.0)
+ap.add_argument("--buffer-cells", type=int, default=None, help="default: the map's buffer size")
+ap.add_argument("--buffer-seed", type=int, default=1)
+ap.add_argument("--iterations", default="1800,6000")
+ap.add_argument("--seeds", type=int, default=1)
+args = ap.parse_args()
 logging.basicConfig(level=logging.INFO)
-map_path, data = sys.argv[1:3]
-scale = float(sys.argv[3]) if len(sys.argv) > 3 else 1.0
-m = load_map(map_path); enc = encoder_from_info(m.encoder, None)
-cap = load_capture(data)
+scale = args.query_scale
+m = load_map(args.map); enc = encoder_from_info(m.encoder, None)
+cap = load_capture(args.data)
 frames, tests = cap.split("train"), cap.split("test")
 K = len(m.experts)
 loc = Localizer(m, enc)
@@ -60,16 +74,15 @@ def score(name, k_Q):
 
 score("Poker (most inliers)", poker)
 score("oracle (least t error)", np.argmin(np.where(np.isfinite(te), te, 1e9), 1))
-from mace_engine.model.gate import gate_from_state_dict
 g0 = gate_from_state_dict(m.gate["state_dict"])
 score("map's gate", g0.route(qemb)[0].numpy())
 # 2. training data: frames (as build_map) and augmented views from a fresh buffer
 bcfg = m.config["map"]["buffer"]
 bcfg = BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])})
-if len(sys.argv) > 4:
-    bcfg = replace(bcfg, size=int(sys.argv[4]))
+if args.buffer_cells:
+    bcfg = replace(bcfg, size=args.buffer_cells)
 t0 = time.time()
-buf = build_buffer(enc, frames, bcfg, seed=1)
+buf = build_buffer(enc, frames, bcfg, seed=args.buffer_seed)
 print(f"buffer {time.time()-t0:.0f} s, {len(buf.w2c_V34)} views", flush=True)
 emb_F = image_embeddings(enc, frames, m.short_side, bcfg.min_cell_std)
 rows_F = rows_per_frame(buf, len(frames))
@@ -83,10 +96,26 @@ loss_V = expert_losses(m.experts, buf, rows_V, gcfg.target_clamp_px, gcfg.cells_
 print(f"view targets {time.time()-t0:.0f} s", flush=True)
 tF, tV = loss_F.argmin(1), loss_V.argmin(1)
 print("targets: frames", np.bincount(tF.numpy(), minlength=K).tolist(), "views", np.bincount(tV.numpy(), minlength=K).tolist())
+iterations = [int(v) for v in args.iterations.split(",")]
+
+
+def fresh_gate(E, T, its, seed):
+    torch.manual_seed(seed)
+    g = Gate(GateConfig(channels=E.shape[1] // 2, experts=K))
+    train_gate(g, E, T, replace(gcfg, iterations=its, seed=seed), Balancer(g.bias_K, BalanceConfig()), 1.0)
+    return g
+
+
 for name, E, T in [("frames", emb_F, tF), ("views", emb_V, tV), ("frames+views", torch.cat([emb_F, emb_V]), torch.cat([tF, tV]))]:
-    for it in (1800, 6000):
-        torch.manual_seed(0)
-        g = Gate(GateConfig(channels=E.shape[1] // 2, experts=K))
-        bal = Balancer(g.bias_K, BalanceConfig())
-        train_gate(g, E, T, replace(gcfg, iterations=it), bal, 1.0)
-        score(f"gate on {name} ({it} its)", g.route(qemb)[0].numpy())
+    for it in iterations:
+        score(f"gate on {name} ({it} its)", fresh_gate(E, T, it, 0).route(qemb)[0].numpy())
+if args.seeds > 1:
+    E, T = torch.cat([emb_F, emb_V]), torch.cat([tF, tV])
+    for it in iterations:
+        for seed in range(args.seeds):
+            score(f"frames+views {it} its, seed {seed}", fresh_gate(E, T, it, seed).route(qemb)[0].numpy())
+    for seed in range(args.seeds):
+        g = gate_from_state_dict(m.gate["state_dict"])
+        train_gate(g, E, T, replace(gcfg, iterations=gcfg.iterations // 2, seed=seed),
+                   Balancer(g.bias_K, BalanceConfig()), 1.0)
+        score(f"map's gate + {gcfg.iterations // 2} its, seed {seed}", g.route(qemb)[0].numpy())

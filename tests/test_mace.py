@@ -126,6 +126,8 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert sum(m.stats["cluster_sizes"]) == len(m.scene["mapping_cameras"]) and min(m.stats["cluster_sizes"]) > 0
     hist = m.gate["history"]
     assert hist["gate"] and hist["joint"] and "usage" in hist["joint"][-1] and "bias" in hist["joint"][-1]
+    # the gate kept is trained afresh after the joint phase: its ALF-LB state starts at zero bias
+    assert hist["final_gate"][0]["it"] == 0 and max(abs(b) for b in hist["final_gate"][0]["bias"]) < 0.01
     info = json.loads(mace("info", k2_map, "--json").stdout)
     assert info["experts"] == 2 and info["gate"] is True
 

@@ -170,10 +170,7 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
     rows_F = rows_per_frame(buf, len(frames))
     gate_data = _GateData(heads, buf, emb, rows_F, cfg.gate, cfg.train.bf16)
-    target = gate_data.targets(cfg.seed)
-    gate = Gate(GateConfig(channels=emb.shape[1] // 2, experts=K))
-    balancer = Balancer(gate.bias_K, cfg.balance)
-    gate_hist = train_gate(gate, gate_data.emb, target, replace(cfg.gate, seed=cfg.seed), balancer, cfg.balance.tau)
+    gate, balancer, gate_hist = _fit_gate(gate_data.emb, gate_data.targets(cfg.seed), K, cfg, cfg.seed)
     stats["gate_s"] = time.perf_counter() - t
     t = time.perf_counter()
     joint_its = max(0, round(cfg.joint_fraction * cfg.train.iterations / K))
@@ -181,13 +178,15 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
                              replace(cfg.joint, iterations=joint_its, seed=cfg.seed, bf16=cfg.train.bf16,
                                      feature_noise=cfg.train.feature_noise), balancer, cfg.balance.tau) if joint_its else []
     stats["joint_s"] = time.perf_counter() - t
-    # The joint phase moves the experts (and can pull the soft router toward a few generalists): refit the
-    # gate to what the final experts explain best, experts frozen, with ALF-LB as before.
+    # The joint phase moves the experts (and pulls the soft router toward what the mixture, not one expert,
+    # explains): the gate that routes queries is a fresh one, trained on what the final experts explain
+    # best, experts frozen, with a fresh ALF-LB. Default town, one K = 4 map (width 256, 4000 iterations),
+    # 120 queries: refitting the joint phase's gate for half the steps picked Poker's expert for 80.0 %
+    # (70.0 % localized), fresh gates on the same samples 83.3-86.7 % (5 seeds), the map built with one
+    # 85.8 % (72.5 % localized).
     t = time.perf_counter()
     target = gate_data.targets(cfg.seed + 1)
-    gate_hist += train_gate(gate, gate_data.emb, target, replace(cfg.gate, seed=cfg.seed + 1,
-                                                                  iterations=cfg.gate.iterations // 2),
-                            balancer, cfg.balance.tau)
+    gate, _, final_hist = _fit_gate(gate_data.emb, target, K, cfg, cfg.seed + 1)
     target = target[:len(frames)]  # the mapping images' own targets, for the stats and the map
     stats["gate_refit_s"] = time.perf_counter() - t
     routed, conf = gate.route(emb)
@@ -199,8 +198,16 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
              "usage %s", K, 100 * stats["routing"]["target_accuracy"], 100 * stats["routing"]["cluster_accuracy"],
              stats["routing"]["usage"])
     gate_info = {"state_dict": gate.state_dict(), "balance": cfg.balance.enabled, "tau": cfg.balance.tau,
-                 "history": {"gate": gate_hist, "joint": joint_hist}, "targets": target.tolist()}
+                 "history": {"gate": gate_hist, "joint": joint_hist, "final_gate": final_hist}, "targets": target.tolist()}
     return heads, gate_info, routed.numpy()
+
+
+def _fit_gate(emb_S2C: torch.Tensor, target_S: torch.Tensor, K: int, cfg: MapConfig, seed: int):
+    """A new gate and ALF-LB state, trained toward ``target_S`` with the experts frozen: (gate, balancer, log)."""
+    gate = Gate(GateConfig(channels=emb_S2C.shape[1] // 2, experts=K))
+    balancer = Balancer(gate.bias_K, cfg.balance)
+    hist = train_gate(gate, emb_S2C, target_S, replace(cfg.gate, seed=seed), balancer, cfg.balance.tau)
+    return gate, balancer, hist
 
 
 class _GateData:
