@@ -17,7 +17,7 @@ from mace_engine.model.head import ExpertHead, HeadConfig, head_from_state_dict
 from mace_engine.model.mapfile import SceneMap, load_map, save_map
 from mace_engine.train.augment import AugmentConfig, augment
 from mace_engine.train.buffer import valid_cells
-from mace_engine.train.loss import LossConfig, reprojection_loss, soft_clamp_width
+from mace_engine.train.loss import LossConfig, reprojection_loss, reprojection_loss_per_cell, soft_clamp_width
 
 ACE_ENCODER_KEYS = [f"{n}.{p}" for n in ("conv1", "conv2", "conv3", "conv4", "res1_conv1", "res1_conv2", "res1_conv3",
                                          "res2_conv1", "res2_conv2", "res2_conv3", "res2_skip") for p in ("weight", "bias")]
@@ -189,6 +189,12 @@ def test_loss_schedule_and_proxy():
     # A point on the ray: valid, zero loss.
     loss2, valid2 = reprojection_loss(torch.tensor([[0.0, 0.0, 3.0]]), px, w2c, K, 10.0, cfg)
     assert valid2.all() and loss2.item() == pytest.approx(0.0)
+    # Per cell (the gate's targets): the two terms above, whose mean is the batch loss.
+    both = torch.tensor([[0.0, 0.0, -5.0], [1.0, 0.0, 10.0]])
+    per_cell = reprojection_loss_per_cell(both, px.repeat(2, 1), w2c.repeat(2, 1, 1), K.repeat(2, 1, 1), 10.0, cfg)
+    assert per_cell[0].item() == pytest.approx(15.0) and per_cell[1].item() == pytest.approx(10.0 * math.tanh(1.0))
+    mean, _ = reprojection_loss(both, px.repeat(2, 1), w2c.repeat(2, 1, 1), K.repeat(2, 1, 1), 10.0, cfg)
+    assert per_cell.mean().item() == pytest.approx(mean.item())
 
 
 def test_pnp_recovers_pose_with_outliers():

@@ -110,6 +110,39 @@ def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
     torch.testing.assert_close(emb[1], embed(feats[view_N == 2].float().T))
 
 
+
+def test_expert_losses_in_chunks_equal_each_images_own_loss():
+    """The gate's targets run all images' cells through each expert in chunks; every image's row must still
+    be the mean reprojection loss over its own (sampled) cells, ``inf`` for an image without cells."""
+    from mace_engine.model.head import ExpertHead, HeadConfig
+    from mace_engine.train.buffer import TrainingBuffer
+    from mace_engine.train.gate_training import expert_losses
+    from mace_engine.train.loss import reprojection_loss
+
+    gen = torch.Generator().manual_seed(0)
+    N, V = 40, 3
+    view_N = torch.randint(V, (N,), generator=gen)
+    w2c_V34 = torch.eye(4)[:3].repeat(V, 1, 1)
+    w2c_V34[:, :, 3] = torch.randn(V, 3, generator=gen)
+    K_V33 = torch.tensor([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]]).repeat(V, 1, 1)
+    buf = TrainingBuffer(torch.randn(N, 16, generator=gen).half(), torch.rand(N, 2, generator=gen) * 80, view_N,
+                         w2c_V34, K_V33, torch.arange(V))
+    heads = [ExpertHead(HeadConfig(16, 32, 1, 2), torch.randn(2, 3, generator=gen) * 3 + torch.tensor([0, 0, 5.0]))
+             for _ in range(2)]
+    rows_F = [torch.arange(0, 13), torch.arange(13, 13), torch.arange(13, 40)]
+    out = expert_losses(heads, buf, rows_F, 10.0, cells=20, seed=1, bf16=False, chunk=7)
+    pick = torch.Generator().manual_seed(1)
+    for i, rows in enumerate(rows_F):
+        r = rows[torch.randperm(len(rows), generator=pick)[:20]]  # the same sampling, image by image
+        for k, e in enumerate(heads):
+            if len(r) == 0:
+                assert out[i, k] == float("inf")
+                continue
+            with torch.no_grad():
+                ref, _ = reprojection_loss(e.points(buf.feats_NC[r].float()), buf.pixel_N2[r],
+                                           w2c_V34[view_N[r]], K_V33[view_N[r]], 10.0)
+            assert out[i, k].item() == pytest.approx(ref.item(), rel=1e-5)
+
 def test_mace_map_routes_saves_and_loads(k2_map):
     from mace_engine.model.mapfile import load_map
 

@@ -23,7 +23,7 @@ from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer, to_tensor
-from mace_engine.train.loss import reprojection_loss
+from mace_engine.train.loss import reprojection_loss_per_cell
 
 log = logging.getLogger(__name__)
 
@@ -86,22 +86,31 @@ def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor]) -> tuple[to
 
 @torch.no_grad()
 def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[torch.Tensor], clamp_px: float,
-                  cells: int, seed: int = 0, bf16: bool | None = None) -> torch.Tensor:
-    """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells."""
+                  cells: int, seed: int = 0, bf16: bool | None = None, chunk: int = 65536) -> torch.Tensor:
+    """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells; ``inf`` where an
+    image has no cells. The samples' cells run through each expert in chunks of ``chunk`` rows: one
+    forward per image and expert (512 rows) spent most of a K = 4 town map's gate time in call overhead."""
     gen = torch.Generator().manual_seed(seed)
     bf16 = resolve_bf16(bf16)
-    out = torch.full((len(rows_F), len(experts)), float("inf"))
-    with Progress("gate targets", len(rows_F)) as bar:
-        for i, rows in enumerate(rows_F):
-            if len(rows) == 0:
-                continue
-            r = rows[torch.randperm(len(rows), generator=gen)[:cells]]
+    picks = [rows[torch.randperm(len(rows), generator=gen)[:cells]] for rows in rows_F]
+    count_F = torch.tensor([len(r) for r in picks], dtype=torch.long)
+    r_M = torch.cat(picks) if picks else torch.zeros(0, dtype=torch.long)
+    image_M = torch.repeat_interleave(torch.arange(len(picks)), count_F)
+    sum_FK = torch.zeros(len(picks), len(experts), dtype=torch.float64)
+    with Progress("gate targets", len(r_M)) as bar:
+        for s in range(0, len(r_M), chunk):
+            r, image = r_M[s:s + chunk], image_M[s:s + chunk]
             view = buf.view_N[r]
+            feats = buf.feats_NC[r].float()
             for k, e in enumerate(experts):
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    pred = e.points(buf.feats_NC[r].float()).float()
-                out[i, k], _ = reprojection_loss(pred, buf.pixel_N2[r], buf.w2c_V34[view], buf.K_V33[view], clamp_px)
-            bar.update_to(i + 1)
+                    pred = e.points(feats).float()
+                loss_M = reprojection_loss_per_cell(pred, buf.pixel_N2[r], buf.w2c_V34[view], buf.K_V33[view],
+                                                    clamp_px)
+                sum_FK[:, k].index_add_(0, image, loss_M.double())
+            bar.update_to(s + len(r))
+    out = (sum_FK / count_F.clamp(min=1)[:, None]).float()
+    out[count_F == 0] = float("inf")
     return out
 
 

@@ -31,23 +31,47 @@ def soft_clamp_width(progress: float, cfg: LossConfig) -> float:
     return cfg.clamp_min_px + (1.0 - w) * (cfg.clamp_max_px - cfg.clamp_min_px)
 
 
-def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
-                      K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
+def _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg: LossConfig):
+    """Camera-frame points (N, 3), L1 pixel errors (N,) and the validity mask (bool, N)."""
     cam_N3 = torch.einsum("nij,nj->ni", w2c_N34[:, :, :3], pred_world_N3) + w2c_N34[:, :, 3]
     z_N = cam_N3[:, 2]
     proj_N3 = torch.einsum("nij,nj->ni", K_N33, cam_N3)
     px_N2 = proj_N3[:, :2] / z_N.clamp(min=cfg.depth_min)[:, None]
     err_N = (px_N2 - pixel_N2).abs().sum(dim=1)
     valid_N = (z_N >= cfg.depth_min) & (z_N <= cfg.depth_max) & (err_N <= cfg.max_reproj_px)
+    return cam_N3, err_N, valid_N
+
+
+def _proxy_targets(pixel_M2, K_M33, cfg: LossConfig):
+    """(M, 3) camera-frame points ``proxy_depth`` along the pixels' rays (z = proxy_depth)."""
+    ones = torch.ones_like(pixel_M2[:, :1])
+    return cfg.proxy_depth * torch.linalg.solve(K_M33, torch.cat([pixel_M2, ones], dim=1))
+
+
+def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
+                      K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
+    cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
     loss_valid = (clamp_px * torch.tanh(err_N[valid_N] / clamp_px)).sum()
     invalid_N = ~valid_N
     if invalid_N.any():
-        ones = torch.ones_like(pixel_N2[invalid_N, :1])
-        rays_M3 = torch.linalg.solve(K_N33[invalid_N], torch.cat([pixel_N2[invalid_N], ones], dim=1))
-        target_M3 = cfg.proxy_depth * rays_M3
+        target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
         loss_invalid = (cam_N3[invalid_N] - target_M3).abs().sum()
     else:
         loss_invalid = cam_N3.new_zeros(())
     return (loss_valid + loss_invalid) / pred_world_N3.shape[0], valid_N
+
+
+@torch.no_grad()
+def reprojection_loss_per_cell(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
+                               K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
+                               ) -> torch.Tensor:
+    """(N,) each cell's term of ``reprojection_loss`` (no gradient): their mean is that loss."""
+    cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
+    loss_N = clamp_px * torch.tanh(err_N / clamp_px)
+    invalid_N = ~valid_N
+    if invalid_N.any():
+        target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
+        loss_N[invalid_N] = (cam_N3[invalid_N] - target_M3).abs().sum(dim=1)
+    return loss_N
