@@ -110,7 +110,6 @@ def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
     torch.testing.assert_close(emb[1], embed(feats[view_N == 2].float().T))
 
 
-
 def test_expert_losses_in_chunks_equal_each_images_own_loss():
     """The gate's targets run all images' cells through each expert in chunks; every image's row must still
     be the mean reprojection loss over its own (sampled) cells, ``inf`` for an image without cells."""
@@ -142,6 +141,7 @@ def test_expert_losses_in_chunks_equal_each_images_own_loss():
                 ref, _ = reprojection_loss(e.points(buf.feats_NC[r].float()), buf.pixel_N2[r],
                                            w2c_V34[view_N[r]], K_V33[view_N[r]], 10.0)
             assert out[i, k].item() == pytest.approx(ref.item(), rel=1e-5)
+
 
 def test_mace_map_routes_saves_and_loads(k2_map):
     from mace_engine.model.mapfile import load_map

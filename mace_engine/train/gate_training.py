@@ -89,7 +89,8 @@ def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[t
                   cells: int, seed: int = 0, bf16: bool | None = None, chunk: int = 65536) -> torch.Tensor:
     """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells; ``inf`` where an
     image has no cells. The samples' cells run through each expert in chunks of ``chunk`` rows: one
-    forward per image and expert (512 rows) spent most of a K = 4 town map's gate time in call overhead."""
+    forward per image and expert (512 rows) took 1.7x as long (167.5 vs 96.5 s on a K = 4 default-town
+    map's 5770 samples)."""
     gen = torch.Generator().manual_seed(seed)
     bf16 = resolve_bf16(bf16)
     picks = [rows[torch.randperm(len(rows), generator=gen)[:cells]] for rows in rows_F]
