@@ -1,6 +1,9 @@
 """One region's expert of the default town, the cheap proxy for MACE's experts (3-8 min a run).
 
-usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S}']
+usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S, "train": {...}, "save": PATH}']
+
+``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
+{"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
 
 K-means the mapping cameras into 4 regions (as ``mace map --experts 4``), trains one expert on region
 CLUSTER's buffer cells, and localizes every 8th of that region's mapping frames and the queries whose
@@ -19,6 +22,7 @@ from mace_engine.train.buffer import BufferConfig, build_buffer, TrainingBuffer
 from mace_engine.train.partition import partition_cameras
 from mace_engine.train.mapping import MapConfig, _train_expert, working_short_side
 from mace_engine.train.trainer import TrainConfig
+from mace_engine.train.loss import LossConfig
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.metrics import pose_errors
@@ -42,13 +46,19 @@ else:
     buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std), seed=0)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
-cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noise, **extra.get("train", {})),
+train_extra = dict(extra.get("train", {}))
+if "loss" in train_extra:  # {"loss": {"depth_max": 60}} -> LossConfig
+    train_extra["loss"] = LossConfig(**train_extra["loss"])
+cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noise, **train_extra),
                 buffer=replace(BufferConfig(), short_side=short))
 ids = np.nonzero(labels == C)[0]
 t0 = time.perf_counter()
 head = _train_expert(enc, buf, pos, ids, cfg, its, {}, 0)
 t_train = time.perf_counter() - t0
 m = SceneMap(encoder=enc.info.to_dict(), short_side=short, experts=[head], config={"map": {"buffer": {"min_cell_std": min_std}}})
+if extra.get("save"):  # keep the one-expert map (e.g. for a per-cell error check against rendered depth)
+    from mace_engine.model.mapfile import save_map
+    save_map(m, Path(extra["save"]))
 loc = Localizer(m, enc)
 qpos = np.array([q.c2w_44[:3, 3] for q in queries])
 near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]

@@ -174,7 +174,7 @@ def test_cell_centres_opencv_convention():
 
 
 def test_loss_schedule_and_proxy():
-    cfg = LossConfig()
+    cfg = LossConfig(depth_prior=0.0)  # ACE's terms (the prior: test_depth_prior_pulls_free_depth_toward_the_proxy)
     assert soft_clamp_width(0.0, cfg) == pytest.approx(50.0) and soft_clamp_width(1.0, cfg) == pytest.approx(1.0)
     assert soft_clamp_width(0.5, cfg) > 40  # the circular schedule stays wide for long
     K = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])[None]
@@ -195,6 +195,28 @@ def test_loss_schedule_and_proxy():
     assert per_cell[0].item() == pytest.approx(15.0) and per_cell[1].item() == pytest.approx(10.0 * math.tanh(1.0))
     mean, _ = reprojection_loss(both, px.repeat(2, 1), w2c.repeat(2, 1, 1), K.repeat(2, 1, 1), 10.0, cfg)
     assert per_cell.mean().item() == pytest.approx(mean.item())
+
+
+def test_depth_prior_pulls_free_depth_toward_the_proxy():
+    """A point exactly on its pixel's ray reprojects with zero error at any depth: ACE's loss leaves its depth
+    free (zero gradient along the ray). The depth prior adds ``depth_prior`` per unit of |z - proxy_depth|
+    and pulls it toward the proxy depth from either side; per cell it is part of the cell's term."""
+    K = torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])[None]
+    w2c = torch.eye(4)[:3][None]
+    px = torch.tensor([[50.0, 50.0]])
+    for z, toward in ((100.0, -1.0), (4.0, 1.0)):
+        for prior in (0.0, 0.05):
+            cfg = LossConfig(depth_prior=prior)
+            pred = torch.tensor([[0.0, 0.0, z]], requires_grad=True)
+            loss, valid = reprojection_loss(pred, px, w2c, K, 10.0, cfg)
+            loss.backward()
+            assert valid.all() and loss.item() == pytest.approx(prior * abs(z - cfg.proxy_depth))
+            if prior == 0:
+                assert pred.grad[0, 2].item() == pytest.approx(0.0)
+            else:  # gradient descent moves z toward 10
+                assert -pred.grad[0, 2].item() * toward == pytest.approx(prior)
+            per_cell = reprojection_loss_per_cell(pred.detach(), px, w2c, K, 10.0, cfg)
+            assert per_cell.item() == pytest.approx(loss.item())
 
 
 def test_pnp_recovers_pose_with_outliers():

@@ -115,7 +115,7 @@ def test_expert_losses_in_chunks_equal_each_images_own_loss():
     be the mean reprojection loss over its own (sampled) cells, ``inf`` for an image without cells."""
     from mace_engine.model.head import ExpertHead, HeadConfig
     from mace_engine.train.buffer import TrainingBuffer
-    from mace_engine.train.gate_training import expert_losses
+    from mace_engine.train.gate_training import TARGET_LOSS, expert_losses
     from mace_engine.train.loss import reprojection_loss
 
     gen = torch.Generator().manual_seed(0)
@@ -139,7 +139,7 @@ def test_expert_losses_in_chunks_equal_each_images_own_loss():
                 continue
             with torch.no_grad():
                 ref, _ = reprojection_loss(e.points(buf.feats_NC[r].float()), buf.pixel_N2[r],
-                                           w2c_V34[view_N[r]], K_V33[view_N[r]], 10.0)
+                                           w2c_V34[view_N[r]], K_V33[view_N[r]], 10.0, TARGET_LOSS)
             assert out[i, k].item() == pytest.approx(ref.item(), rel=1e-5)
 
 

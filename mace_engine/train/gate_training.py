@@ -23,7 +23,7 @@ from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer, to_tensor
-from mace_engine.train.loss import reprojection_loss_per_cell
+from mace_engine.train.loss import LossConfig, reprojection_loss_per_cell
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,11 @@ def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor]) -> tuple[to
     return (torch.stack(emb) if emb else torch.zeros(0, 2 * buf.feats_NC.shape[1])), idx
 
 
+#: The targets compare how well each expert explains an image: reprojection only, no depth prior (a
+#: training regulariser, not evidence).
+TARGET_LOSS = LossConfig(depth_prior=0.0)
+
+
 @torch.no_grad()
 def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[torch.Tensor], clamp_px: float,
                   cells: int, seed: int = 0, bf16: bool | None = None, chunk: int = 65536) -> torch.Tensor:
@@ -107,7 +112,7 @@ def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[t
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     pred = e.points(feats).float()
                 loss_M = reprojection_loss_per_cell(pred, buf.pixel_N2[r], buf.w2c_V34[view], buf.K_V33[view],
-                                                    clamp_px)
+                                                    clamp_px, TARGET_LOSS)
                 sum_FK[:, k].index_add_(0, image, loss_M.double())
             bar.update_to(s + len(r))
     out = (sum_FK / count_F.clamp(min=1)[:, None]).float()

@@ -7,7 +7,7 @@ the weights' usage. At inference only argmax(z + b) runs."""
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -17,7 +17,7 @@ from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer
-from mace_engine.train.loss import reprojection_loss
+from mace_engine.train.loss import LossConfig, reprojection_loss
 from mace_engine.train.trainer import feature_spread
 
 log = logging.getLogger(__name__)
@@ -38,6 +38,7 @@ class JointConfig:
     feature_noise: float = 0.0
     hard: bool = True
     seed: int = 0
+    loss: LossConfig = field(default_factory=LossConfig)  # the experts' own (mapping passes TrainConfig.loss)
 
 
 def mixture_weights(alpha_BK: torch.Tensor, hard: bool) -> torch.Tensor:
@@ -75,7 +76,8 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
                 preds_KN3 = torch.stack([e.points(feats).float() for e in experts])
             pred_N3 = torch.einsum("nk,knc->nc", alpha_NK, preds_KN3)
             view = buf.view_N[rows]
-            loss, valid = reprojection_loss(pred_N3, buf.pixel_N2[rows], buf.w2c_V34[view], buf.K_V33[view], cfg.clamp_px)
+            loss, valid = reprojection_loss(pred_N3, buf.pixel_N2[rows], buf.w2c_V34[view], buf.K_V33[view], cfg.clamp_px,
+                                            cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

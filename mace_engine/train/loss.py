@@ -23,6 +23,15 @@ class LossConfig:
     depth_max: float = 1000.0
     max_reproj_px: float = 1000.0
     proxy_depth: float = 10.0
+    #: Loss per unit of depth (px per capture unit) pulling valid cells' camera-frame depth toward
+    #: ``proxy_depth``: a Laplace depth prior (as in Bian et al., "Scene Coordinate Reconstruction Priors",
+    #: 2025). The reprojection loss leaves a point's depth along its ray free where the views do not pin
+    #: it; on the default town's streets (cameras of one pass share their heading) such points drifted
+    #: to 3-90x their depth, consistent in every mapping view and wrong in every query. Views that do pin a
+    #: depth outweigh 0.05 px per unit. One region's expert of the default town (1200 steps), its queries:
+    #: 0 -> 65 / 62 cm (seeds 0 / 1), 0.02 -> 56, 0.05 -> 53 / 48, 0.1 -> 54, 0.2 -> 57 cm; region 1
+    #: 240 -> 34 cm (README, "Depth prior"). 0: ACE's loss.
+    depth_prior: float = 0.05
 
 
 def soft_clamp_width(progress: float, cfg: LossConfig) -> float:
@@ -54,6 +63,8 @@ def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N
     """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
     loss_valid = (clamp_px * torch.tanh(err_N[valid_N] / clamp_px)).sum()
+    if cfg.depth_prior > 0:
+        loss_valid = loss_valid + cfg.depth_prior * (cam_N3[valid_N, 2] - cfg.proxy_depth).abs().sum()
     invalid_N = ~valid_N
     if invalid_N.any():
         target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
@@ -70,6 +81,8 @@ def reprojection_loss_per_cell(pred_world_N3: torch.Tensor, pixel_N2: torch.Tens
     """(N,) each cell's term of ``reprojection_loss`` (no gradient): their mean is that loss."""
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
     loss_N = clamp_px * torch.tanh(err_N / clamp_px)
+    if cfg.depth_prior > 0:
+        loss_N = loss_N + cfg.depth_prior * (cam_N3[:, 2] - cfg.proxy_depth).abs()
     invalid_N = ~valid_N
     if invalid_N.any():
         target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)

@@ -1,0 +1,76 @@
+"""How far a map's scene coordinates are from a synthetic scene's rendered depth, per cell.
+
+usage: python scripts/depth_check.py MAP DATA [--split train|test] [--every N]
+
+For every N-th frame of the split: the map's routed expert predicts one world point per textured cell (the
+cells PnP uses); the rendered depth (``DATA/SPLIT/depth/NAME.npy``, planar camera z, as ``mace synth``
+writes it) at the cell's pixel gives the true point. Prints the median 3D error, the reprojection error of
+the predicted points under the frame's ground-truth pose (px at working resolution), and the predicted /
+true camera-frame depth ratio, overall and by true depth. A ratio far above 1 with a small reprojection
+error is the failure the depth prior is for: points on the right rays at the wrong depth.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mace_engine.data import load_capture
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders.registry import encoder_from_info
+from mace_engine.localize.localizer import Localizer
+from mace_engine.model.mapfile import load_map
+
+DEPTH_BINS_M = ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf))
+
+
+def frame_cells(loc: Localizer, frame, data: Path, split: str):
+    """(true depth M, 3D error M, reprojection error px M, depth ratio M) over the frame's textured cells
+    with a rendered depth."""
+    image, K = load_frame_image(frame, loc.map.short_side)
+    feats, pts_N3, _, _ = loc.predict(image)
+    keep_N, pix_M2 = loc.cells(image, *feats.shape[1:])
+    depth = np.load(data / split / "depth" / (Path(frame.name).stem + ".npy"))
+    if depth.shape != image.shape[:2]:
+        depth = cv2.resize(depth, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
+    u = np.clip(np.round(pix_M2[:, 0]).astype(int), 0, image.shape[1] - 1)
+    v = np.clip(np.round(pix_M2[:, 1]).astype(int), 0, image.shape[0] - 1)
+    z_M = depth[v, u]
+    ray_M3 = np.linalg.solve(K, np.c_[pix_M2, np.ones(len(pix_M2))].T).T
+    c2w = frame.c2w_44
+    true_M3 = (ray_M3 * z_M[:, None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    pred_M3 = pts_N3.numpy()[keep_N]
+    w2c = np.linalg.inv(c2w)
+    cam_M3 = pred_M3 @ w2c[:3, :3].T + w2c[:3, 3]
+    proj_M3 = cam_M3 @ K.T
+    reproj_M = np.abs(proj_M3[:, :2] / np.maximum(proj_M3[:, 2:], 1e-3) - pix_M2).sum(axis=1)
+    ok = z_M > 0
+    return (z_M[ok], np.linalg.norm(pred_M3 - true_M3, axis=1)[ok], reproj_M[ok],
+            (cam_M3[:, 2] / np.maximum(z_M, 1e-3))[ok])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("map", type=Path)
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--split", default="train", choices=("train", "test"))
+    ap.add_argument("--every", type=int, default=8, help="every N-th frame of the split")
+    args = ap.parse_args()
+    scene_map = load_map(args.map)
+    loc = Localizer(scene_map, encoder_from_info(scene_map.encoder))
+    parts = [frame_cells(loc, f, args.data, args.split) for f in load_capture(args.data).split(args.split)[::args.every]]
+    z, err, reproj, ratio = (np.concatenate(p) for p in zip(*parts))
+    print(f"{args.split}: {len(z)} cells of {len(parts)} frames; 3D error median {np.median(err):.2f} m; "
+          f"reprojection median {np.median(reproj):.1f} px (< 5 px: {100 * np.mean(reproj < 5):.0f} %); "
+          f"depth ratio median {np.median(ratio):.2f}")
+    for lo, hi in DEPTH_BINS_M:
+        s = (z >= lo) & (z < hi)
+        if s.any():
+            print(f"  true depth {lo}-{hi} m: {100 * s.mean():.0f} % of cells, 3D error {np.median(err[s]):.2f} m, "
+                  f"reprojection {np.median(reproj[s]):.1f} px, depth ratio {np.median(ratio[s]):.2f}")
+
+
+if __name__ == "__main__":
+    main()
