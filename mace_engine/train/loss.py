@@ -5,7 +5,8 @@ L1 pixel error goes through a tanh soft clamp ``c * tanh(e / c)`` whose width ``
 ``clamp_max_px`` to ``clamp_min_px`` on ACE's circular schedule. Cells whose prediction is behind or
 too close to the camera (z < ``depth_min``), too far (z > ``depth_max``) or off by more than
 ``max_reproj_px`` are pulled (L1, in the camera frame) toward a proxy point ``proxy_depth`` along
-their pixel's ray instead. Distances are in the capture's unit.
+their pixel's ray instead. Valid cells also pay ``depth_prior`` per unit of |z - proxy_depth| (a depth
+prior; 0 gives ACE's loss exactly). Distances are in the capture's unit.
 """
 from __future__ import annotations
 
