@@ -44,8 +44,9 @@ def add_mapping_options(p: argparse.ArgumentParser) -> None:
                    help="skip cells whose 8x8 window varies less than this (grey levels 0..255) when mapping and "
                         f"localizing; 0 keeps every cell (default {d.buffer.min_cell_std:g})")
     p.add_argument("--depth-prior", type=float, default=d.train.loss.depth_prior,
-                   help="loss per unit of depth pulling predicted depths toward the proxy depth (10 units), "
-                        f"so depths the views leave free do not drift away; 0 = ACE's loss (default {d.train.loss.depth_prior:g})")
+                   help="loss per unit of depth pulling predicted depths toward the proxy depth (10 units), so "
+                        "depths the views leave free do not drift away; 0 = ACE's loss "
+                        f"(default {d.train.loss.depth_prior:g})")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")

@@ -174,9 +174,9 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     stats["gate_s"] = time.perf_counter() - t
     t = time.perf_counter()
     joint_its = max(0, round(cfg.joint_fraction * cfg.train.iterations / K))
-    joint_hist = train_joint(gate, heads, buf, emb, rows_F,
-                             replace(cfg.joint, iterations=joint_its, seed=cfg.seed, bf16=cfg.train.bf16,
-                                     feature_noise=cfg.train.feature_noise, loss=cfg.train.loss), balancer, cfg.balance.tau) if joint_its else []
+    joint_cfg = replace(cfg.joint, iterations=joint_its, seed=cfg.seed, bf16=cfg.train.bf16,
+                        feature_noise=cfg.train.feature_noise, loss=cfg.train.loss)
+    joint_hist = train_joint(gate, heads, buf, emb, rows_F, joint_cfg, balancer, cfg.balance.tau) if joint_its else []
     stats["joint_s"] = time.perf_counter() - t
     # The joint phase moves the experts (and pulls the soft router toward what the mixture, not one expert,
     # explains): the gate that routes queries is a fresh one, trained on what the final experts explain
