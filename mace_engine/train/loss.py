@@ -58,14 +58,20 @@ def _proxy_targets(pixel_M2, K_M33, cfg: LossConfig):
     return cfg.proxy_depth * torch.linalg.solve(K_M33, torch.cat([pixel_M2, ones], dim=1))
 
 
+def _valid_terms(cam_N3, err_N, clamp_px: float, cfg: LossConfig):
+    """(N,) the term of a valid cell: its soft-clamped pixel error plus the depth prior."""
+    terms_N = clamp_px * torch.tanh(err_N / clamp_px)
+    if cfg.depth_prior > 0:
+        terms_N = terms_N + cfg.depth_prior * (cam_N3[:, 2] - cfg.proxy_depth).abs()
+    return terms_N
+
+
 def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
                       K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
-    loss_valid = (clamp_px * torch.tanh(err_N[valid_N] / clamp_px)).sum()
-    if cfg.depth_prior > 0:
-        loss_valid = loss_valid + cfg.depth_prior * (cam_N3[valid_N, 2] - cfg.proxy_depth).abs().sum()
+    loss_valid = _valid_terms(cam_N3[valid_N], err_N[valid_N], clamp_px, cfg).sum()
     invalid_N = ~valid_N
     if invalid_N.any():
         target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
@@ -81,9 +87,7 @@ def reprojection_loss_per_cell(pred_world_N3: torch.Tensor, pixel_N2: torch.Tens
                                ) -> torch.Tensor:
     """(N,) each cell's term of ``reprojection_loss`` (no gradient): their mean is that loss."""
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
-    loss_N = clamp_px * torch.tanh(err_N / clamp_px)
-    if cfg.depth_prior > 0:
-        loss_N = loss_N + cfg.depth_prior * (cam_N3[:, 2] - cfg.proxy_depth).abs()
+    loss_N = _valid_terms(cam_N3, err_N, clamp_px, cfg)
     invalid_N = ~valid_N
     if invalid_N.any():
         target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
