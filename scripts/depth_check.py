@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from export.conventions import backproject_depth, project_points
 from mace_engine.data import load_capture
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders.registry import encoder_from_info
@@ -38,17 +39,12 @@ def frame_cells(loc: Localizer, frame, data: Path, split: str):
     u = np.clip(np.round(pix_M2[:, 0]).astype(int), 0, image.shape[1] - 1)
     v = np.clip(np.round(pix_M2[:, 1]).astype(int), 0, image.shape[0] - 1)
     z_M = depth[v, u]
-    ray_M3 = np.linalg.solve(K, np.c_[pix_M2, np.ones(len(pix_M2))].T).T
-    c2w = frame.c2w_44
-    true_M3 = (ray_M3 * z_M[:, None]) @ c2w[:3, :3].T + c2w[:3, 3]
+    true_M3 = backproject_depth(K, frame.c2w_44, pix_M2, z_M)
     pred_M3 = pts_N3.numpy()[keep_N]
-    w2c = np.linalg.inv(c2w)
-    cam_M3 = pred_M3 @ w2c[:3, :3].T + w2c[:3, 3]
-    proj_M3 = cam_M3 @ K.T
-    reproj_M = np.abs(proj_M3[:, :2] / np.maximum(proj_M3[:, 2:], 1e-3) - pix_M2).sum(axis=1)
+    proj_M2, pred_z_M = project_points(K, frame.c2w_44, pred_M3)
+    reproj_M = np.abs(proj_M2 - pix_M2).sum(axis=1)
     ok = z_M > 0
-    return (z_M[ok], np.linalg.norm(pred_M3 - true_M3, axis=1)[ok], reproj_M[ok],
-            (cam_M3[:, 2] / np.maximum(z_M, 1e-3))[ok])
+    return (z_M[ok], np.linalg.norm(pred_M3 - true_M3, axis=1)[ok], reproj_M[ok], pred_z_M[ok] / z_M[ok])
 
 
 def main() -> None:
