@@ -2,6 +2,9 @@
 
 usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S, "train": {...}, "save": PATH}']
 
+Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
+train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields).
+
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
 
@@ -25,6 +28,7 @@ from mace_engine.train.trainer import TrainConfig
 from mace_engine.train.loss import LossConfig
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.pnp import PnPConfig
 from mace_engine.localize.metrics import pose_errors
 from mace_engine.data.images import load_frame_image
 logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -34,12 +38,13 @@ frames = cap.split("train"); queries = cap.split("test")
 pos = cap.camera_centers("train")
 labels, _ = partition_cameras(pos, 4, 0)
 enc = make_encoder("xfeat")
-short = working_short_side(frames, 480)
 extra = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
+# "short": working short side in px; above the frames' own (240) it upsamples them (bilinear)
+short = int(extra.get("short", working_short_side(frames, 480)))
 min_std = float(extra.get("min_std", 0.0))
 cache = Path.home() / ".cache/mace/region_sweep"
 cache.mkdir(parents=True, exist_ok=True)
-bufp = cache / (f"buf_{min_std:g}.pt" if min_std else "buf.pt")
+bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == 240 else f"buf_{min_std:g}_{short}.pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
@@ -52,6 +57,10 @@ if "loss" in train_extra:  # {"loss": {"depth_max": 60}} -> LossConfig
 cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noise, **train_extra),
                 buffer=replace(BufferConfig(), short_side=short))
 ids = np.nonzero(labels == C)[0]
+if extra.get("overlap_m"):  # also train on other regions' frames within overlap_m of this region's cameras
+    d = np.sqrt(((pos[:, None] - pos[None, ids]) ** 2).sum(-1)).min(axis=1)
+    ids = np.nonzero((labels == C) | (d <= float(extra["overlap_m"])))[0]
+    print("overlap", extra["overlap_m"], "m:", len(ids), "frames, region", int((labels == C).sum()))
 t0 = time.perf_counter()
 head = _train_expert(enc, buf, pos, ids, cfg, its, {}, 0)
 t_train = time.perf_counter() - t0
@@ -59,10 +68,10 @@ m = SceneMap(encoder=enc.info.to_dict(), short_side=short, experts=[head], confi
 if extra.get("save"):  # keep the one-expert map (e.g. for a per-cell error check against rendered depth)
     from mace_engine.model.mapfile import save_map
     save_map(m, Path(extra["save"]))
-loc = Localizer(m, enc)
+loc = Localizer(m, enc, **({"pnp": PnPConfig(**extra["pnp"])} if "pnp" in extra else {}))
 qpos = np.array([q.c2w_44[:3, 3] for q in queries])
 near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]
-def run(fs):
+def run(fs, split_border=False):
     out = []
     for f in fs:
         im, K = load_frame_image(f, short)
@@ -71,10 +80,17 @@ def run(fs):
         out.append((r.pnp.localized, e[0] * 100, e[1], r.pnp.inlier_ratio))
     a = np.array(out, dtype=float)
     ok = a[:, 0] > 0
-    return {"n": len(a), "loc": 100 * ok.mean(), "in25": 100 * np.mean(ok & (a[:, 1] <= 25) & (a[:, 2] <= 2)),
+    res = {}
+    if split_border:  # queries within / beyond 10 m of another region's nearest camera: medians cm
+        other = pos[labels != C]
+        d = np.array([np.sqrt(((f.c2w_44[:3, 3] - other) ** 2).sum(-1)).min() for f in fs])
+        res = {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
+               "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
+               "n_border": int((d <= 10).sum())}
+    return {**res, "n": len(a), "loc": 100 * ok.mean(), "in25": 100 * np.mean(ok & (a[:, 1] <= 25) & (a[:, 2] <= 2)),
             "in50": 100 * np.mean((a[:, 1] <= 50) & (a[:, 2] <= 5)),
             "med_cm": float(np.median(a[:, 1])), "med_deg": float(np.median(a[:, 2])), "ratio": float(np.median(a[:, 3]))}
-mres = run([frames[i] for i in ids[::8]])
-qres = run([q for q, n in zip(queries, near) if n == C])
+mres = run([frames[i] for i in np.nonzero(labels == C)[0][::8]])
+qres = run([q for q, n in zip(queries, near) if n == C], split_border=True)
 print("RESULT", json.dumps({"C": C, "its": its, "noise": noise, "width": width, "extra": extra, "train_s": round(t_train),
                             "map": mres, "query": qres}))

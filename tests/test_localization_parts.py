@@ -252,6 +252,28 @@ def test_pnp_refuses_weak_evidence():
     assert solve_pnp(pix, X, K2, 320, 240, PnPConfig(min_inlier_ratio=0.1)).localized
 
 
+def test_pnp_tight_refinement_drops_biased_matches():
+    """Half of the matches sit 8 px off in one direction: inside RANSAC's 10 px, they pull its pose;
+    refining on the matches within 5 px (the default at 240 px: ACE's 10 px per 480) recovers the exact one."""
+    from export.conventions import backproject_depth
+    from mace_engine.localize.pnp import tight_refine_px
+
+    rng = np.random.default_rng(3)
+    K = np.array([[230.0, 0, 159.5], [0, 230.0, 119.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.5, 0.2, -1.0]
+    pix = np.stack([rng.uniform(0, 320, 600), rng.uniform(0, 240, 600)], 1)
+    shift = np.where(np.arange(600)[:, None] < 300, [8.0, 0.0], [0.0, 0.0])
+    X = backproject_depth(K, c2w, pix + shift, rng.uniform(5, 30, 600))
+    assert tight_refine_px(PnPConfig(), 320, 240) == 5.0 and tight_refine_px(PnPConfig(), 640, 480) == 0.0
+    loose = solve_pnp(pix, X, K, 320, 240, PnPConfig(refine_px=0.0))
+    tight = solve_pnp(pix, X, K, 320, 240)
+    assert loose.localized and tight.localized and tight.inliers == loose.inliers  # the guard sees RANSAC's count
+    t_loose, _ = pose_errors(c2w, loose.c2w_44)
+    t_tight, r_tight = pose_errors(c2w, tight.c2w_44)
+    assert t_loose > 0.05 and t_tight < 1e-3 and r_tight < 1e-2, (t_loose, t_tight)
+
+
 def test_rotation_error_has_no_acos_noise_floor():
     axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     for deg in (1e-4, 0.01, 1.0, 179.0):
@@ -286,12 +308,14 @@ def test_map_file_round_trip_and_corruption(tmp_path):
 
 def test_decoder_centres_follow_the_camera_count():
     """At most one centre per 4 cameras; a handful of cameras gets ACE's single mean."""
-    from mace_engine.train.mapping import decoder_centres
+    from mace_engine.train.mapping import decoder_centres, n_decoder_centres
 
     rng = np.random.default_rng(0)
     many, few = rng.normal(size=(400, 3)), rng.normal(size=(7, 3))
     assert decoder_centres(many, 50, 0).shape == (50, 3)
     assert decoder_centres(many[:100], 50, 0).shape == (25, 3)
+    # the count `mace bench core` uses to map N = 50 and N = 1 once on a handful of photos
+    assert [n_decoder_centres(c, n) for c, n in [(400, 50), (100, 50), (7, 50), (7, 1), (3, 1)]] == [50, 25, 1, 1, 1]
     torch.testing.assert_close(decoder_centres(few, 50, 0), torch.from_numpy(few.mean(0, keepdims=True)).float())
 
 

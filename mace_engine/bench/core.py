@@ -15,7 +15,7 @@ from mace_engine.localize.evaluate import evaluate
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.structure_baseline import StructureConfig, evaluate_structure
 from mace_engine.precision import precision_name
-from mace_engine.train.mapping import MapConfig, build_map
+from mace_engine.train.mapping import MapConfig, build_map, n_decoder_centres
 
 COLUMNS = ["dataset", "method", "median_t_cm", "median_r_deg", "pct_5cm_5deg", "pct_10cm_5deg", "pct_25cm_2deg",
            "pct_localized", "mapping_s", "latency_ms_median", "latency_ms_encoder_median", "latency_ms_head_median",
@@ -36,7 +36,13 @@ def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (5
     for root in datasets:
         capture = load_capture(root)
         name = root.name
+        # Asked counts that resolve to the same decoder (N = 50 and 1 on a 7-photo capture) map once.
+        n_train = len(capture.split("train"))
+        asked: dict[int, list[int]] = {}
         for n in centres:
+            asked.setdefault(n_decoder_centres(n_train, n), []).append(n)
+        for group in asked.values():
+            n = group[0]
             mcfg = dataclasses.replace(cfg, decoder_centres=n)
             with tempfile.TemporaryDirectory() as tmp:
                 path = (keep_maps / f"{name}_N{n}.mace") if keep_maps else Path(tmp) / "scene.mace"
@@ -45,7 +51,9 @@ def run_core(datasets: list[Path], cfg: MapConfig, centres: tuple[int, ...] = (5
             loc = Localizer(m, make_encoder(cfg.encoder))
             s = evaluate(loc, capture, "test")["summary"]
             used = m.experts[0].cfg.n_centres  # fewer than asked on small captures (decoder_centres)
-            label = f"ACE recipe, 1 expert, decoder N={used}" + (f" (asked {n})" if used != n else "")
+            label = f"ACE recipe, 1 expert, decoder N={used}"
+            if group != [used]:
+                label += f" (asked {' and '.join(map(str, group))})"
             rows.append(_row(name, label, s, mapping_s=m.stats["mapping_s"], map_mb=map_mb))
         if structure:
             r = evaluate_structure(capture, StructureConfig(short_side=cfg.buffer.short_side))

@@ -19,6 +19,9 @@ from mace_engine.precision import PRECISIONS, bf16_from_precision
 def add_pnp_options(p: argparse.ArgumentParser) -> None:
     d = PnPConfig()
     p.add_argument("--threshold", type=float, default=d.reproj_px, help="RANSAC inlier threshold in pixels")
+    p.add_argument("--refine-threshold", type=float, default=d.refine_px,
+                   help="refine the pose on the matches within this many pixels (default: 10 px per 480 px of the "
+                        "working short side, ACE's threshold scaled; 0: off)")
     p.add_argument("--min-inliers", type=int, default=d.min_inliers, help="fewer inliers: not localized")
     p.add_argument("--min-inlier-ratio", type=float, default=d.min_inlier_ratio,
                    help="smaller share of cells as inliers: not localized")
@@ -33,7 +36,7 @@ def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
     return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers,
-                                          min_inlier_ratio=args.min_inlier_ratio),
+                                          min_inlier_ratio=args.min_inlier_ratio, refine_px=args.refine_threshold),
                      bf16=bf16_from_precision(args.precision), routing=args.routing)
 
 

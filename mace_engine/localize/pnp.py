@@ -18,6 +18,27 @@ class PnPConfig:
     # ``min_inlier_ratio`` of the cells (genuine frames measured 40-75 %; a blank image 20 %).
     min_inliers: int = 50
     min_inlier_ratio: float = 0.3
+    #: After RANSAC (and the guard, on its inliers at ``reproj_px``), refine the pose on the matches within
+    #: ``refine_px`` of it (truncated loss), when at least ``min_inliers`` are. None: ACE's 10 px scaled to
+    #: the working image's short side (``ACE_REPROJ_PX`` per ``ACE_SHORT_SIDE``), so 5 px on the default
+    #: town's 240 px frames and no change at 480 px; 0: off. ``tight_refine_px``.
+    refine_px: float | None = None
+
+
+ACE_REPROJ_PX = 10.0
+ACE_SHORT_SIDE = 480
+
+
+def tight_refine_px(cfg: PnPConfig, width: int, height: int) -> float:
+    """The refinement's threshold for a ``width`` x ``height`` working image (0: no refinement).
+
+    RANSAC's 10 px suits ACE's 480 px frames; at 240 px it takes in matches twice as far off in angle. On the
+    default town's K = 4 map (12000 iterations) refining on the matches within 5 px put 35.0 % of the
+    queries within 25 cm / 2 deg instead of 28.3 %, localized share unchanged (95.0 %); RANSAC itself at 5 px
+    gave 40.0 % but localized fewer (90.0 %) and on the tiny scene's coarse map (120 px) at 2.5 px none
+    (docs/results/pnp_sweep_default_k4_12000.txt)."""
+    px = cfg.refine_px if cfg.refine_px is not None else ACE_REPROJ_PX * min(width, height) / ACE_SHORT_SIDE
+    return float(px) if px < cfg.reproj_px else 0.0
 
 
 @dataclass(frozen=True)
@@ -50,9 +71,30 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     w2c = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
     if not np.isfinite(w2c).all():
         return PnPResult(False, None, inliers, ratio, "RANSAC returned a non-finite pose")
+    refine_px = tight_refine_px(cfg, width, height)
+    if refine_px > 0 and inliers >= cfg.min_inliers:
+        w2c = _refine_tight(pixels_N2[ok], points_N3[ok], w2c, K_33, camera, refine_px, cfg.min_inliers)
     c2w = invert_rigid(w2c)
     if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio:
         return PnPResult(False, None, inliers, ratio, f"{inliers} inliers ({100 * ratio:.0f}% of {n} cells; needs "
                                                       f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)",
                          estimate_c2w_44=c2w)
     return PnPResult(True, c2w, inliers, ratio, estimate_c2w_44=c2w)
+
+
+def _refine_tight(pixels_M2: np.ndarray, points_M3: np.ndarray, w2c_44: np.ndarray, K_33: np.ndarray, camera: dict,
+                  px: float, min_matches: int) -> np.ndarray:
+    """``w2c_44`` refined on the matches within ``px`` of it (truncated loss at ``px``); unchanged when fewer
+    than ``min_matches`` are, or when the refinement returns a non-finite pose."""
+    cam_M3 = points_M3 @ w2c_44[:3, :3].T + w2c_44[:3, 3]
+    z_M = cam_M3[:, 2]
+    proj_M2 = (cam_M3 @ np.asarray(K_33).T)[:, :2] / np.where(z_M > 1e-9, z_M, np.nan)[:, None]
+    near_M = (z_M > 1e-9) & (np.linalg.norm(proj_M2 - pixels_M2, axis=1) <= px)
+    if near_M.sum() < min_matches:
+        return w2c_44
+    pose = poselib.CameraPose()
+    pose.R, pose.t = w2c_44[:3, :3], w2c_44[:3, 3]
+    pose, _ = poselib.refine_absolute_pose(pixels_M2[near_M].astype(np.float64), points_M3[near_M].astype(np.float64),
+                                           pose, camera, {"loss_type": "TRUNCATED", "loss_scale": float(px)})
+    out = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
+    return out if np.isfinite(out).all() else w2c_44

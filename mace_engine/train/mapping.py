@@ -58,6 +58,11 @@ class MapConfig:
 CAMERAS_PER_CENTRE = 4
 
 
+def n_decoder_centres(n_cameras: int, n: int) -> int:
+    """How many centres ``decoder_centres`` gives ``n_cameras`` cameras when asked for ``n``."""
+    return max(1, min(n, n_cameras // CAMERAS_PER_CENTRE))
+
+
 def decoder_centres(centers_N3: np.ndarray, n: int, seed: int) -> torch.Tensor:
     """Position-decoder centres: k-means of the camera positions (n == 1: their mean, as ACE).
 
@@ -65,7 +70,7 @@ def decoder_centres(centers_N3: np.ndarray, n: int, seed: int) -> torch.Tensor:
     fewer than 8 cameras gets ACE's mean. K-means of a handful of cameras into many centres only repeats
     the cameras, and on fountain-P11 (7 cameras) N = 50 was worse in every run (5.1 cm vs 2.5 cm at 6000
     iterations; 3.1 vs 2.4 cm at 4000)."""
-    n = min(n, len(centers_N3) // CAMERAS_PER_CENTRE)
+    n = n_decoder_centres(len(centers_N3), n)
     if n <= 1:
         return torch.from_numpy(centers_N3.mean(axis=0, keepdims=True)).float()
     C, _ = kmeans(centers_N3, n, seed)
