@@ -82,3 +82,16 @@ def test_bench_mapping_options_reach_every_map(bench):
     assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
     default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))
     assert default == MapConfig() and default.train.bf16 is None  # None: bf16 where native
+
+
+def test_pose_solver_options_reach_the_config():
+    """`--refine-threshold` (the tight refinement after RANSAC) defaults to the resolution-scaled one, 0 = off."""
+    from mace_engine.cli.evaluate import pnp_config_from_args
+    from mace_engine.localize.pnp import PnPConfig
+
+    p = build_parser()
+    for cmd in ("eval", "localize"):
+        extra = ["M.mace", "D"] if cmd == "eval" else ["M.mace", "a.jpg", "-o", "p.json"]
+        assert pnp_config_from_args(p.parse_args([cmd, *extra])) == PnPConfig()
+        cfg = pnp_config_from_args(p.parse_args([cmd, *extra, "--refine-threshold", "0", "--threshold", "8"]))
+        assert (cfg.refine_px, cfg.reproj_px) == (0.0, 8.0)

@@ -32,12 +32,16 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
                    help="gate: the map's gate picks one expert (MACE); all: every expert tries, most inliers win (Poker)")
 
 
+def pnp_config_from_args(args: argparse.Namespace) -> PnPConfig:
+    return PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers, min_inlier_ratio=args.min_inlier_ratio,
+                     refine_px=args.refine_threshold)
+
+
 def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
-    return Localizer(m, enc, PnPConfig(reproj_px=args.threshold, min_inliers=args.min_inliers,
-                                          min_inlier_ratio=args.min_inlier_ratio, refine_px=args.refine_threshold),
-                     bf16=bf16_from_precision(args.precision), routing=args.routing)
+    return Localizer(m, enc, pnp_config_from_args(args), bf16=bf16_from_precision(args.precision),
+                     routing=args.routing)
 
 
 def register(sub) -> None:
