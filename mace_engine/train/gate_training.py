@@ -35,7 +35,10 @@ class GateTrainConfig:
     batch: int = 64
     lr: float = 1e-3
     target_clamp_px: float = 10.0
-    cells_per_image: int = 512
+    # Cells per image or view whose mean loss picks its target expert. On the default town's K = 4 map
+    # (5130 augmented views) 128 cells pick the same expert as 512 for 99.86 % of the views (256: 99.90 %;
+    # 512 with another sample: 99.98 %) in 30 s instead of 84 s, and the targets are computed twice a map.
+    cells_per_image: int = 128
     # Train on the buffer's augmented views (scale, rotation, brightness) as well as the mapping images: the
     # queries are seen from other places and angles. Default town, one K = 4 map (width 256, 4000
     # iterations), 120 queries: the gate picks Poker's expert for 81 % -> 92 %, 69 % -> 79 % localized,
