@@ -7,11 +7,16 @@ BUFFER.pt: a TrainingBuffer's tensors as scripts/region_sweep.py caches them (~/
 docs/results/gate_target_cells_default_k4.txt holds the run behind GateTrainConfig.cells_per_image.
 """
 import sys
-import time, torch
+import time
 from pathlib import Path
+
+import torch
+
 from mace_engine.model.mapfile import load_map
 from mace_engine.train.buffer import TrainingBuffer
-from mace_engine.train.gate_training import expert_losses, rows_per_frame, rows_per_view, GateTrainConfig
+from mace_engine.train.gate_training import GateTrainConfig, expert_losses, rows_per_view
+
+CLAMP_PX = GateTrainConfig().target_clamp_px
 m = load_map(sys.argv[1])
 buf = TrainingBuffer(**torch.load(Path(sys.argv[2]), weights_only=True))
 rows = rows_per_view(buf)
@@ -19,10 +24,10 @@ experts = m.experts
 res = {}
 for cells in (512, 256, 128):
     t = time.perf_counter()
-    L = expert_losses(experts, buf, rows, GateTrainConfig().target_clamp_px, cells, seed=0)
+    L = expert_losses(experts, buf, rows, CLAMP_PX, cells, seed=0)
     res[cells] = (L.argmin(1), time.perf_counter() - t)
     print(cells, "cells:", round(res[cells][1], 1), "s", flush=True)
-L2 = expert_losses(experts, buf, rows, GateTrainConfig().target_clamp_px, 512, seed=1).argmin(1)
+L2 = expert_losses(experts, buf, rows, CLAMP_PX, 512, seed=1).argmin(1)
 for c in (512, 256, 128):
     print(c, "agree with 512 (seed 0):", float((res[c][0] == res[512][0]).float().mean()))
 print("512 seed 1 vs seed 0:", float((L2 == res[512][0]).float().mean()), "views", len(rows))

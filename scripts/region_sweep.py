@@ -39,12 +39,20 @@ pos = cap.camera_centers("train")
 labels, _ = partition_cameras(pos, 4, 0)
 enc = make_encoder("xfeat")
 extra = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
+native = working_short_side(frames, 480)
 # "short": working short side in px; above the frames' own (240) it upsamples them (bilinear)
-short = int(extra.get("short", working_short_side(frames, 480)))
+short = int(extra.get("short", native))
+
+
+def nearest_m(a_N3, b_M3):
+    """(N,) distance from each of a's points to the nearest of b's."""
+    return np.sqrt(((a_N3[:, None] - b_M3[None]) ** 2).sum(-1)).min(axis=1)
+
+
 min_std = float(extra.get("min_std", 0.0))
 cache = Path.home() / ".cache/mace/region_sweep"
 cache.mkdir(parents=True, exist_ok=True)
-bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == 240 else f"buf_{min_std:g}_{short}.pt")
+bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == native else f"buf_{min_std:g}_{short}.pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
@@ -58,7 +66,7 @@ cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noi
                 buffer=replace(BufferConfig(), short_side=short))
 ids = np.nonzero(labels == C)[0]
 if extra.get("overlap_m"):  # also train on other regions' frames within overlap_m of this region's cameras
-    d = np.sqrt(((pos[:, None] - pos[None, ids]) ** 2).sum(-1)).min(axis=1)
+    d = nearest_m(pos, pos[ids])
     ids = np.nonzero((labels == C) | (d <= float(extra["overlap_m"])))[0]
     print("overlap", extra["overlap_m"], "m:", len(ids), "frames, region", int((labels == C).sum()))
 t0 = time.perf_counter()
@@ -82,8 +90,7 @@ def run(fs, split_border=False):
     ok = a[:, 0] > 0
     res = {}
     if split_border:  # queries within / beyond 10 m of another region's nearest camera: medians cm
-        other = pos[labels != C]
-        d = np.array([np.sqrt(((f.c2w_44[:3, 3] - other) ** 2).sum(-1)).min() for f in fs])
+        d = nearest_m(np.array([f.c2w_44[:3, 3] for f in fs]), pos[labels != C])
         res = {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
                "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
                "n_border": int((d <= 10).sum())}

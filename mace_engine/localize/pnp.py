@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import poselib
 
-from export.conventions import invert_rigid, rigid_from_Rt
+from export.conventions import invert_rigid, project_points, rigid_from_Rt
 
 
 @dataclass(frozen=True)
@@ -71,10 +71,10 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     w2c = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
     if not np.isfinite(w2c).all():
         return PnPResult(False, None, inliers, ratio, "RANSAC returned a non-finite pose")
+    c2w = invert_rigid(w2c)
     refine_px = tight_refine_px(cfg, width, height)
     if refine_px > 0 and inliers >= cfg.min_inliers:
-        w2c = _refine_tight(pixels_N2[ok], points_N3[ok], w2c, K_33, camera, refine_px, cfg.min_inliers)
-    c2w = invert_rigid(w2c)
+        c2w = _refine_tight(pixels_N2[ok], points_N3[ok], c2w, K_33, camera, refine_px, cfg.min_inliers)
     if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio:
         return PnPResult(False, None, inliers, ratio, f"{inliers} inliers ({100 * ratio:.0f}% of {n} cells; needs "
                                                       f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)",
@@ -82,19 +82,19 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     return PnPResult(True, c2w, inliers, ratio, estimate_c2w_44=c2w)
 
 
-def _refine_tight(pixels_M2: np.ndarray, points_M3: np.ndarray, w2c_44: np.ndarray, K_33: np.ndarray, camera: dict,
+def _refine_tight(pixels_M2: np.ndarray, points_M3: np.ndarray, c2w_44: np.ndarray, K_33: np.ndarray, camera: dict,
                   px: float, min_matches: int) -> np.ndarray:
-    """``w2c_44`` refined on the matches within ``px`` of it (truncated loss at ``px``); unchanged when fewer
-    than ``min_matches`` are, or when the refinement returns a non-finite pose."""
-    cam_M3 = points_M3 @ w2c_44[:3, :3].T + w2c_44[:3, 3]
-    z_M = cam_M3[:, 2]
-    proj_M2 = (cam_M3 @ np.asarray(K_33).T)[:, :2] / np.where(z_M > 1e-9, z_M, np.nan)[:, None]
-    near_M = (z_M > 1e-9) & (np.linalg.norm(proj_M2 - pixels_M2, axis=1) <= px)
+    """``c2w_44`` (camera-to-world) refined on the matches within ``px`` of it (truncated loss at ``px``);
+    unchanged when fewer than ``min_matches`` are, or when the refinement returns a non-finite pose."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera: never near
+        proj_M2, z_M = project_points(K_33, c2w_44, points_M3)
+        near_M = (z_M > 1e-9) & (np.linalg.norm(proj_M2 - pixels_M2, axis=1) <= px)
     if near_M.sum() < min_matches:
-        return w2c_44
+        return c2w_44
+    w2c_44 = invert_rigid(c2w_44)
     pose = poselib.CameraPose()
     pose.R, pose.t = w2c_44[:3, :3], w2c_44[:3, 3]
     pose, _ = poselib.refine_absolute_pose(pixels_M2[near_M].astype(np.float64), points_M3[near_M].astype(np.float64),
                                            pose, camera, {"loss_type": "TRUNCATED", "loss_scale": float(px)})
     out = rigid_from_Rt(np.asarray(pose.R), np.asarray(pose.t))
-    return out if np.isfinite(out).all() else w2c_44
+    return invert_rigid(out) if np.isfinite(out).all() else c2w_44
