@@ -176,6 +176,30 @@ def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):
     assert {f["expert"] for f in g["frames"]} <= {0, 1} and all(0.5 <= f["gate_confidence"] <= 1 for f in g["frames"])
     # Poker tries both experts: it never ends with fewer inliers than the gate's choice
     assert all(fp["inliers"] >= fg["inliers"] for fg, fp in zip(g["frames"], p["frames"]))
+    assert all(f["experts_run"] == 1 and f["routed_expert"] == f["expert"] for f in g["frames"])
+    assert all(f["experts_run"] == 2 for f in p["frames"])
+
+
+def test_fallback_tries_the_runner_up_only_where_the_routed_expert_fails(k2_map, tiny_scene, tmp_path):
+    """``--fallback 1``: a localized query costs one expert and keeps the gate's pose; a rejected one (here:
+    every query, the guard asks for more inliers than there are cells) also runs the other expert, keeps
+    the most inliers like Poker, and still reports the gate's own choice."""
+    def run(*extra):
+        out = tmp_path / "r.json"
+        mace("eval", k2_map, tiny_scene, "--split", "test", "--json", out, *extra)
+        return json.loads(out.read_text())["frames"]
+    gate, fb = run(), run("--fallback", "1")
+    for g, f in zip(gate, fb):
+        assert f["routed_expert"] == g["expert"]
+        if g["localized"]:
+            assert (f["experts_run"], f["expert"], f["c2w"]) == (1, g["expert"], g["c2w"])
+        else:
+            assert f["experts_run"] == 2 and f["inliers"] >= g["inliers"]
+    impossible = ("--min-inliers", "100000")
+    poker, fb = run("--routing", "all", *impossible), run("--fallback", "1", *impossible)
+    assert not any(f["localized"] for f in fb) and all(f["experts_run"] == 2 for f in fb)
+    assert [f["inliers"] for f in fb] == [f["inliers"] for f in poker]
+    assert [f["expert"] for f in fb] == [f["expert"] for f in poker]
 
 
 def test_localization_bench_rejects_unknown_variants(tmp_path):
@@ -199,7 +223,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
-    assert set(rows) == {"ACE", "MACE", "Poker"}
+    assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback"}
     need = {"method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
             "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min"}
     assert all(need <= r.keys() for r in rows.values())
@@ -208,4 +232,10 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert rows["MACE"]["map_mb"] == rows["Poker"]["map_mb"]
     assert rows["MACE"]["active_mb"] < rows["Poker"]["active_mb"] < 2.1 * rows["MACE"]["active_mb"]
     assert 0.0 <= rows["MACE"]["routing_accuracy"] <= 1.0 and rows["ACE"]["routing_accuracy"] is None
+    # the fallback row: the same map, one expert per localized query, two per rejected one
+    fb = rows["MACE + fallback"]
+    assert fb["map_mb"] == rows["MACE"]["map_mb"] and 1.0 <= fb["experts_run_mean"] <= 2.0
+    assert rows["MACE"]["experts_run_mean"] == 1.0 and rows["Poker"]["experts_run_mean"] == 2.0
+    assert rows["MACE"]["active_mb"] <= fb["active_mb"] <= rows["Poker"]["active_mb"]
+    assert fb["pct_localized"] >= rows["MACE"]["pct_localized"]
     assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,5 +1,6 @@
 """``mace bench localization DATA``: the paper's table in one run on one machine: ACE (1 expert), Poker
-(the MACE map's K experts, all run, most inliers win), MACE, MACE w/o ALF-LB, MACE w/o decoder, plus a
+(the MACE map's K experts, all run, most inliers win), MACE, MACE + fallback (the same map; the gate's
+runner-up tries the images the routed expert does not localize), MACE w/o ALF-LB, MACE w/o decoder, plus a
 figure (training cameras top-down coloured by the expert the gate routes them to; expert usage on the
 queries with and without balancing)."""
 from __future__ import annotations
@@ -26,11 +27,14 @@ from mace_engine.train.mapping import MapConfig, build_map
 
 COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
            "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded",
-           "usage_max_over_min", "routing_accuracy"]
+           "usage_max_over_min", "routing_accuracy", "experts_run_mean"]
+
+FALLBACK = 1  # the "MACE + fallback" row: the gate's runner-up tries what the routed expert does not localize
 
 
-def active_mb(m: SceneMap, experts_run: int) -> float:
-    """Weights touched per query: the experts run (fp16, as stored) plus the gate (float32)."""
+def active_mb(m: SceneMap, experts_run: float) -> float:
+    """Weights touched per query: the experts run (fp16, as stored; a mean over the queries where it varies)
+    plus the gate (float32)."""
     gate = sum(v.numel() * 4 for k, v in m.gate["state_dict"].items() if k != "bias_K") if m.gate else 0
     return (experts_run * m.expert_bytes() + gate) / 1e6
 
@@ -85,20 +89,23 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             m = build_map(capture, mcfg, path)
             map_mb = path.stat().st_size / 1e6
         maps[name] = m
-        routings = [("gate", name)] + ([("all", "Poker")] if name == "MACE" else [])
-        for routing, label in routings:
-            loc = Localizer(m, encoder, routing=routing)
+        routings = [("gate", 0, name)] + ([("all", 0, "Poker"), ("gate", FALLBACK, "MACE + fallback")]
+                                          if name == "MACE" and len(m.experts) > 1 else [])
+        for routing, fallback, label in routings:
+            loc = Localizer(m, encoder, routing=routing, fallback=fallback)
             res = evaluate(loc, capture, "test")
             results[label] = res
             s = res["summary"]
             K = len(m.experts)
-            rows.append({"method": label, "experts": K, "map_mb": map_mb,
-                         "active_mb": active_mb(m, K if routing == "all" else 1), "mapping_s": m.stats["mapping_s"],
+            run_mean = float(np.mean([f["experts_run"] for f in res["frames"]]))
+            rows.append({"method": label, "experts": K, "map_mb": map_mb, "experts_run_mean": run_mean,
+                         "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
                          **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg",
                                               "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded",
                                               "median_r_deg_unguarded")},
                          "usage_max_over_min": _usage_ratio(res["frames"], K),
-                         "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if routing == "gate" else None,
+                         "routing_accuracy": (routing_accuracy(loc, m, capture, res["frames"])
+                                              if routing == "gate" and not fallback else None),
                          "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")})
     if figure is not None and "MACE" in maps:
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
@@ -109,7 +116,10 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
-                      "active_mb: weights used per query (experts as stored, fp16, plus the gate)",
+                      f"MACE + fallback: the same map and gate; when the routed expert does not localize a query, "
+                      f"the next {FALLBACK} in the gate's order tries it (most inliers win)",
+                      "active_mb: weights used per query (experts as stored, fp16, plus the gate; "
+                      "experts_run_mean of them)",
                       "usage_max_over_min: queries routed to the busiest / the least used expert",
                       "*_unguarded: medians over RANSAC's poses before the not-localized guard"]}
 

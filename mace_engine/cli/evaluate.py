@@ -30,6 +30,9 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
                    help="expert inference precision: auto = bf16 only where the CPU has it natively")
     p.add_argument("--routing", default="gate", choices=ROUTINGS,
                    help="gate: the map's gate picks one expert (MACE); all: every expert tries, most inliers win (Poker)")
+    p.add_argument("--fallback", type=int, default=0, metavar="N",
+                   help="with the gate: when the routed expert does not localize an image, the next N experts in the "
+                        "gate's order try it (most inliers win); 0: one expert per image")
 
 
 def pnp_config_from_args(args: argparse.Namespace) -> PnPConfig:
@@ -41,7 +44,7 @@ def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
     return Localizer(m, enc, pnp_config_from_args(args), bf16=bf16_from_precision(args.precision),
-                     routing=args.routing)
+                     routing=args.routing, fallback=args.fallback)
 
 
 def register(sub) -> None:

@@ -2,6 +2,9 @@
 
 Routing: ``gate`` (MACE; a one-expert map needs none), or ``all`` (Poker: every expert localizes the image
 and the most inliers win; K times the head and RANSAC cost, the baseline MACE is measured against).
+With the gate, ``fallback`` > 0 lets the next experts in the gate's order try an image the routed one does
+not localize (the most inliers win; it stops at the first that localizes): a localized image still costs
+one expert, a rejected one up to ``1 + fallback``.
 
 Cells the map was built without (too little texture, ``BufferConfig.min_cell_std``) are left out of PnP
 too, and the inlier ratio of the not-localized guard is over the cells kept."""
@@ -27,23 +30,29 @@ ROUTINGS = ("gate", "all")
 @dataclass
 class LocalizeResult:
     pnp: PnPResult
-    expert: int
+    expert: int  # the expert whose pose this is
     timings_ms: dict = field(default_factory=dict)  # encoder, gate, head, ransac, total
     confidence: float = 1.0  # the gate's probability for the routed expert (1 with one expert)
+    routed: int | None = None  # the gate's first choice (None: same as ``expert``)
+    experts_run: int = 1
 
     def to_dict(self) -> dict:
         """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
         p = self.pnp
         return {"localized": p.localized, "c2w": p.c2w_44.tolist() if p.localized else None, "inliers": p.inliers,
                 "inlier_ratio": p.inlier_ratio, "expert": self.expert, "gate_confidence": self.confidence,
-                "reason": p.reason, "timings_ms": self.timings_ms}
+                "reason": p.reason, "timings_ms": self.timings_ms,
+                "routed_expert": self.expert if self.routed is None else self.routed, "experts_run": self.experts_run}
 
 
 class Localizer:
     def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool | None = None,
-                 routing: str = "gate"):
+                 routing: str = "gate", fallback: int = 0):
         if routing not in ROUTINGS:
             raise ValueError(f"routing must be one of {ROUTINGS}, got {routing!r}")
+        if fallback < 0:
+            raise ValueError(f"fallback must be >= 0 experts, got {fallback}")
+        self.fallback = fallback
         self.map = scene_map
         self.encoder = encoder
         self.pnp = pnp
@@ -56,10 +65,16 @@ class Localizer:
     @torch.no_grad()
     def route(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[int, float]:
         """(expert, the gate's confidence) from the statistics of the kept cells (``keep_N``; all if None)."""
+        order, probs = self.ranking(feats_Chw, keep_N)
+        return order[0], float(probs[order[0]])
+
+    @torch.no_grad()
+    def ranking(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[list[int], np.ndarray]:
+        """The experts in the gate's order (most probable first) and its probabilities ``(K,)``."""
         if self.gate is None:
-            return 0, 1.0
-        k, conf = self.gate.route(embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])
-        return int(k[0]), float(conf[0])
+            return list(range(len(self.map.experts))), np.full(len(self.map.experts), 1.0 / len(self.map.experts))
+        p_K = self.gate.probs(embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])[0]
+        return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy()
 
     @torch.no_grad()
     def expert_points(self, feats_Chw: torch.Tensor, expert: int) -> torch.Tensor:
@@ -72,22 +87,24 @@ class Localizer:
         """Encoder features ``(C, h, w)``, the routed expert's scene coordinates per cell ``(h * w, 3)``
         (world frame, row-major over the cell grid), the expert index and stage timings (ms, with the
         gate's confidence under ``"confidence"``)."""
-        feats, _, pts_N3, expert, timings = self._forward(image_HW3)
-        return feats, pts_N3, expert, timings
+        feats, _, pts_N3, order, timings = self._forward(image_HW3)
+        return feats, pts_N3, order[0], timings
 
     @torch.no_grad()
     def _forward(self, image_HW3: np.ndarray):
-        """``predict``'s outputs plus the kept cells (``cells()``), computed once for the gate and for PnP."""
+        """``predict``'s outputs plus the kept cells (``cells()``), computed once for the gate and for PnP, and
+        the experts in the gate's order instead of the routed one."""
         t0 = time.perf_counter()
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
         cells = self.cells(image_HW3, *feats.shape[1:])
         t1 = time.perf_counter()
-        expert, conf = self.route(feats, cells[0] if self.gate else None)
+        order, probs_K = self.ranking(feats, cells[0] if self.gate else None)
+        conf = float(probs_K[order[0]]) if self.gate else 1.0
         t2 = time.perf_counter()
-        pts_N3 = self.expert_points(feats, expert)
+        pts_N3 = self.expert_points(feats, order[0])
         t3 = time.perf_counter()
-        return feats, cells, pts_N3, expert, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1),
-                                              "head": 1e3 * (t3 - t2), "confidence": conf}
+        return feats, cells, pts_N3, order, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1),
+                                             "head": 1e3 * (t3 - t2), "confidence": conf}
 
     def cells(self, image_HW3: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
         """The cells PnP uses (bool over the row-major ``(h, w)`` grid: the textured ones, as in mapping) and
@@ -107,17 +124,24 @@ class Localizer:
     def localize(self, image_HW3: np.ndarray, K_33: np.ndarray) -> LocalizeResult:
         """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
         t0 = time.perf_counter()
-        feats, cells, pts_N3, expert, timings = self._forward(image_HW3)  # cells: once, for every expert
+        feats, cells, pts_N3, order, timings = self._forward(image_HW3)  # cells: once, for every expert
         conf = timings.pop("confidence")
         t2 = time.perf_counter()
+        routed = expert = order[0]
         res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
-        if self.routing == "all" and len(self.map.experts) > 1:
-            for k in range(len(self.map.experts)):
-                if k == expert:
-                    continue
-                r = self.solve(image_HW3, K_33, feats, k, cells=cells)
-                if r.inliers > res.inliers:
-                    res, expert = r, k
+        if self.routing == "all":
+            others = order[1:]
             conf = float("nan")
+        else:
+            others = [] if res.localized else order[1:1 + self.fallback]
+        run = 1
+        for k in others:
+            r = self.solve(image_HW3, K_33, feats, k, cells=cells)
+            run += 1
+            if r.inliers > res.inliers:
+                res, expert = r, k
+            if self.routing == "gate" and res.localized:
+                break
         t3 = time.perf_counter()
-        return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}, conf)
+        return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}, conf,
+                              routed, run)

@@ -53,9 +53,13 @@ class Gate(nn.Module):
     @torch.no_grad()
     def route(self, emb_B2C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(expert index (B,), confidence (B,)): argmax and softmax probability of z + b."""
-        p = torch.softmax(self(emb_B2C) + self.bias_K, dim=-1)
-        conf, k = p.max(dim=-1)
+        conf, k = self.probs(emb_B2C).max(dim=-1)
         return k, conf
+
+    @torch.no_grad()
+    def probs(self, emb_B2C: torch.Tensor) -> torch.Tensor:
+        """(B, K) softmax of the biased logits z + b: the routing order and confidence per expert."""
+        return torch.softmax(self(emb_B2C) + self.bias_K, dim=-1)
 
 
 def gate_from_state_dict(sd: dict) -> Gate:
