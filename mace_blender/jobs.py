@@ -14,9 +14,10 @@ _TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; 
 
 
 def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
-                   intrinsics: str | None = None, out: str | None = None) -> tuple[EngineJob, str]:
+                   intrinsics: str | None = None, out: str | None = None, fallback: int = 0) -> tuple[EngineJob, str]:
     """``mace localize`` in the background; returns the job and the poses.json it will write (in a temporary
-    folder unless ``out`` is given: call ``discard_output`` once it is read)."""
+    folder unless ``out`` is given: call ``discard_output`` once it is read). ``fallback``: experts tried after
+    the routed one on a photo it does not localize (``mace localize --fallback``)."""
     if out is None:
         folder = tempfile.mkdtemp(prefix="mace-localize-")
         _TEMP_DIRS.add(folder)
@@ -26,6 +27,8 @@ def start_localize(python: str, map_path: str, images: list[str], focal: float |
         args += ["--intrinsics", intrinsics]
     elif focal:
         args += ["--focal", str(focal)]  # neither: the engine reads each photo's EXIF focal length
+    if fallback:
+        args += ["--fallback", str(int(fallback))]
     return EngineJob(python, args), out
 
 

@@ -60,7 +60,8 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
         try:
             job, out = jobs.start_localize(_python(context), bpy.path.abspath(props.map_path), images,
                                            focal=props.focal if not props.intrinsics_path else None,
-                                           intrinsics=bpy.path.abspath(props.intrinsics_path) or None)
+                                           intrinsics=bpy.path.abspath(props.intrinsics_path) or None,
+                                           fallback=props.fallback)
         except OSError as e:
             self.report({"ERROR"}, f"engine not started: {e}")
             return {"CANCELLED"}
@@ -187,6 +188,9 @@ class MACE_SceneProps(bpy.types.PropertyGroup):
                                    description="focal length of the photos in pixels (0: the K file, or each photo's EXIF)")
     intrinsics_path: bpy.props.StringProperty(name="K file", subtype="FILE_PATH",
                                               description="3x3 intrinsics file (OpenCV convention), optional")
+    fallback: bpy.props.IntProperty(name="Fallback experts", default=0, min=0, max=16,
+                                    description="when the gate's expert does not localize a photo, this many more "
+                                                "experts (in the gate's order) try it; 0: one expert per photo")
     running: bpy.props.BoolProperty(default=False)
     cancel_requested: bpy.props.BoolProperty(default=False)
     progress: bpy.props.FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")

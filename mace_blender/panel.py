@@ -19,6 +19,7 @@ class MACE_PT_localize_splat(bpy.types.Panel):
         col.label(text="Query photos")
         col.prop(props, "focal")
         col.prop(props, "intrinsics_path")
+        col.prop(props, "fallback")
         if props.running:
             col.progress(factor=props.progress, text=props.status or "localizing")
             col.operator("mace.cancel", icon="CANCEL")

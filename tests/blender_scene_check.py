@@ -67,7 +67,7 @@ for fmt in ("glb", "usdz", "ply"):
 
 # the localization job the modal operator polls, with the real engine and map
 photos = sorted(str(p) for p in (work / "photos").iterdir())
-job, poses = jobs.start_localize(engine_python, map_path, photos, focal=114.3)
+job, poses = jobs.start_localize(engine_python, map_path, photos, focal=114.3, fallback=1)
 ticks = 0
 while job.poll() == "running":
     ticks += 1  # the "UI" keeps running while the engine works
@@ -78,6 +78,7 @@ out["localize_progress"] = job.fraction
 r2, _ = jobs.read_localized(poses)
 out["localized"] = sum(r.localized for r in r2)
 out["queried"] = len(r2)
+out["experts_run"] = sorted({f["experts_run"] for f in json.loads(Path(poses).read_text())["frames"]})
 jobs.discard_output(poses)
 out["temp_output_removed"] = not Path(poses).parent.exists()
 kept = work / "kept" / "poses.json"

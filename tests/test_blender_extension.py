@@ -143,6 +143,8 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert res["export_glb_cameras"] == 1 and res["export_usdz_cameras"] == 1
     assert res["localize_state"] == "done" and res["queried"] == 4 and res["localize_ticks"] > 0
     assert res["localize_progress"] == 1.0
+    # the job ran with --fallback 1 (an option the engine did not know would fail it above)
+    assert set(res["experts_run"]) <= {1, 2}
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
     assert res["temp_output_removed"] and res["chosen_output_kept"]  # no mace-localize-* folder left in /tmp
