@@ -3,7 +3,8 @@
 usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S, "train": {...}, "save": PATH}']
 
 Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
-train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields).
+train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields),
+``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
@@ -52,11 +53,14 @@ def nearest_m(a_N3, b_M3):
 min_std = float(extra.get("min_std", 0.0))
 cache = Path.home() / ".cache/mace/region_sweep"
 cache.mkdir(parents=True, exist_ok=True)
+size = int(extra.get("buffer_size", BufferConfig().size))
 bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == native else f"buf_{min_std:g}_{short}.pt")
+if size != BufferConfig().size:
+    bufp = bufp.with_name(f"{bufp.stem}_{size}.pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
-    buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std), seed=0)
+    buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size), seed=0)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
 train_extra = dict(extra.get("train", {}))

@@ -202,6 +202,29 @@ def test_fallback_tries_the_runner_up_only_where_the_routed_expert_fails(k2_map,
     assert [f["expert"] for f in fb] == [f["expert"] for f in poker]
 
 
+def test_interleaved_evaluation_gives_each_localizer_its_own_poses(k2_map, tiny_scene):
+    """``evaluate_many`` (the bench: every row localizes each query in turn, so latencies share the machine's
+    state) returns per localizer exactly what ``evaluate`` returns for it alone."""
+    from mace_engine.data import load_capture
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.localize.evaluate import evaluate, evaluate_many
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.model.mapfile import load_map
+
+    m = load_map(k2_map)
+    enc = encoder_from_info(m.encoder, None)
+    capture = load_capture(tiny_scene)
+    locs = {"gate": Localizer(m, enc), "all": Localizer(m, enc, routing="all"),
+            "fallback": Localizer(m, enc, fallback=1)}
+    together = evaluate_many(locs, capture, "test")
+    assert list(together) == list(locs)
+    for name, loc in locs.items():
+        alone = evaluate(loc, capture, "test")
+        keys = ("name", "localized", "c2w", "inliers", "expert", "routed_expert", "experts_run", "t_err_unguarded_cm")
+        assert [[f[k] for k in keys] for f in together[name]["frames"]] == [[f[k] for k in keys] for f in alone["frames"]]
+        assert together[name]["summary"]["pct_localized"] == alone["summary"]["pct_localized"]
+
+
 def test_localization_bench_rejects_unknown_variants(tmp_path):
     """A typo in ``--variants`` is a one-line error naming the choices, before any mapping starts."""
     from mace_engine.bench.localization import run_localization_bench

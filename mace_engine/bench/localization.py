@@ -17,7 +17,7 @@ from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.data import Capture, load_capture
 from mace_engine.encoders import make_encoder
 from mace_engine.errors import MaceError
-from mace_engine.localize.evaluate import evaluate
+from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.precision import precision_name
@@ -67,6 +67,20 @@ def _usage_ratio(frames: list[dict], K: int) -> float:
     return float(u.max() / max(u.min(), 1)) if K > 1 else 1.0
 
 
+def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capture: Capture, gate_scored: bool) -> dict:
+    """One table row; ``gate_scored``: the row whose routing accuracy measures the gate."""
+    s = res["summary"]
+    K = len(m.experts)
+    run_mean = float(np.mean([f["experts_run"] for f in res["frames"]]))
+    return {"method": label, "experts": K, "map_mb": map_mb, "experts_run_mean": run_mean,
+            "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
+            **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg", "pct_25cm_2deg",
+                                 "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded")},
+            "usage_max_over_min": _usage_ratio(res["frames"], K),
+            "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if gate_scored else None,
+            "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")}
+
+
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
                            variants: tuple[str, ...] = LOCALIZATION_VARIANTS, keep_maps: Path | None = None) -> dict:
     """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
@@ -80,33 +94,25 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                "MACE": dataclasses.replace(cfg, experts=experts),
                "MACE w/o ALF-LB": dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False)),
                "MACE w/o decoder": dataclasses.replace(cfg, experts=experts, decoder_centres=1)}
-    rows, maps, results = [], {}, {}
     encoder = make_encoder(cfg.encoder)
-    for name in variants:
-        mcfg = configs[name]
+    maps, map_mb = {}, {}
+    for name in variants:  # every map first: their localizers then run interleaved (evaluate_many)
         with tempfile.TemporaryDirectory() as tmp:
             path = (keep_maps / f"{name.replace(' ', '_').replace('/', '')}.mace") if keep_maps else Path(tmp) / "scene.mace"
-            m = build_map(capture, mcfg, path)
-            map_mb = path.stat().st_size / 1e6
-        maps[name] = m
-        routings = [("gate", 0, name)] + ([("all", 0, "Poker"), ("gate", FALLBACK, "MACE + fallback")]
-                                          if name == "MACE" and len(m.experts) > 1 else [])
-        for routing, fallback, label in routings:
-            loc = Localizer(m, encoder, routing=routing, fallback=fallback)
-            res = evaluate(loc, capture, "test")
-            results[label] = res
-            s = res["summary"]
-            K = len(m.experts)
-            run_mean = float(np.mean([f["experts_run"] for f in res["frames"]]))
-            rows.append({"method": label, "experts": K, "map_mb": map_mb, "experts_run_mean": run_mean,
-                         "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
-                         **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg",
-                                              "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded",
-                                              "median_r_deg_unguarded")},
-                         "usage_max_over_min": _usage_ratio(res["frames"], K),
-                         "routing_accuracy": (routing_accuracy(loc, m, capture, res["frames"])
-                                              if routing == "gate" and not fallback else None),
-                         "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")})
+            maps[name] = build_map(capture, configs[name], path)
+            map_mb[name] = path.stat().st_size / 1e6
+    runs = {}  # label -> (map name, routing, fallback)
+    for name, m in maps.items():
+        runs[name] = (name, "gate", 0)
+        if name == "MACE" and len(m.experts) > 1:
+            runs["Poker"] = (name, "all", 0)
+            runs["MACE + fallback"] = (name, "gate", FALLBACK)
+    locs = {label: Localizer(maps[name], encoder, routing=routing, fallback=fallback)
+            for label, (name, routing, fallback) in runs.items()}
+    results = evaluate_many(locs, capture, "test")
+    rows = [_row(label, locs[label], maps[name], map_mb[name], results[label], capture,
+                 gate_scored=routing == "gate" and not fallback)
+            for label, (name, routing, fallback) in runs.items()]
     if figure is not None and "MACE" in maps:
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
@@ -116,6 +122,8 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
+                      "latency: every map is built first, then each query is localized by every row in turn "
+                      "(order rotating), so the latencies share the machine's state",
                       f"MACE + fallback: the same map and gate; when the routed expert does not localize a query, "
                       f"the next {FALLBACK} in the gate's order tries it (most inliers win)",
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate; "

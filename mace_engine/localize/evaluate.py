@@ -18,24 +18,41 @@ log = logging.getLogger(__name__)
 
 
 def evaluate(localizer: Localizer, capture: Capture, split: str = "test", thresholds=DEFAULT_THRESHOLDS) -> dict:
+    return evaluate_many({"": localizer}, capture, split, thresholds)[""]
+
+
+def evaluate_many(localizers: dict[str, Localizer], capture: Capture, split: str = "test",
+                  thresholds=DEFAULT_THRESHOLDS) -> dict[str, dict]:
+    """``evaluate`` for several localizers, interleaved: each frame is localized by every one in turn (the
+    order rotating from frame to frame), so a drift of the machine's speed during the run lands on all of
+    them alike and their latencies compare. Poses are the same as one ``evaluate`` each."""
     frames = capture.split(split)
+    names = list(localizers)
     # Errors in cm when the capture is metric; otherwise in 1/100 of its unit (keys named the same).
-    rows = []
+    rows = {n: [] for n in names}
     with Progress(f"localize {split}", len(frames)) as bar:
         for i, f in enumerate(frames):
-            image, K = load_frame_image(f, localizer.map.short_side)
-            res = localizer.localize(image, K)
-            row = {"name": f.name, **res.to_dict(), "t_err_cm": None, "r_err_deg": None,
-                   "t_err_unguarded_cm": None, "r_err_unguarded_deg": None}
-            # RANSAC's pose before the not-localized guard; for a localized frame it is the reported pose.
-            if res.pnp.estimate_c2w_44 is not None:
-                t_err, r_err = pose_errors(f.c2w_44, res.pnp.estimate_c2w_44)
-                row["t_err_unguarded_cm"], row["r_err_unguarded_deg"] = 100.0 * t_err, r_err
-                if res.pnp.localized:
-                    row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err
-            rows.append(row)
+            images = {}
+            for n in names[i % len(names):] + names[:i % len(names)]:
+                loc = localizers[n]
+                if loc.map.short_side not in images:
+                    images[loc.map.short_side] = load_frame_image(f, loc.map.short_side)
+                rows[n].append(_frame_row(loc, f, *images[loc.map.short_side]))
             bar.update_to(i + 1)
-    return {"summary": summarize(rows, thresholds), "unit": capture.unit, "frames": rows}
+    return {n: {"summary": summarize(rows[n], thresholds), "unit": capture.unit, "frames": rows[n]} for n in names}
+
+
+def _frame_row(localizer: Localizer, f, image, K) -> dict:
+    res = localizer.localize(image, K)
+    row = {"name": f.name, **res.to_dict(), "t_err_cm": None, "r_err_deg": None,
+           "t_err_unguarded_cm": None, "r_err_unguarded_deg": None}
+    # RANSAC's pose before the not-localized guard; for a localized frame it is the reported pose.
+    if res.pnp.estimate_c2w_44 is not None:
+        t_err, r_err = pose_errors(f.c2w_44, res.pnp.estimate_c2w_44)
+        row["t_err_unguarded_cm"], row["r_err_unguarded_deg"] = 100.0 * t_err, r_err
+        if res.pnp.localized:
+            row["t_err_cm"], row["r_err_deg"] = 100.0 * t_err, r_err
+    return row
 
 
 def write_pose_lines(result: dict, path: Path) -> None:

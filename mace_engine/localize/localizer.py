@@ -131,7 +131,7 @@ class Localizer:
         res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
         if self.routing == "all":
             others = order[1:]
-            conf = float("nan")
+            conf = float("nan") if others else conf  # Poker has no routed expert to be confident in
         else:
             others = [] if res.localized else order[1:1 + self.fallback]
         run = 1

@@ -58,6 +58,11 @@ def _proxy_targets(pixel_M2, K_M33, cfg: LossConfig):
     return cfg.proxy_depth * torch.linalg.solve(K_M33, torch.cat([pixel_M2, ones], dim=1))
 
 
+def _invalid_terms(cam_M3, pixel_M2, K_M33, cfg: LossConfig):
+    """(M,) the term of an invalid cell: L1 distance (camera frame) to its proxy point."""
+    return (cam_M3 - _proxy_targets(pixel_M2, K_M33, cfg)).abs().sum(dim=1)
+
+
 def _valid_terms(cam_N3, err_N, clamp_px: float, cfg: LossConfig):
     """(N,) the term of a valid cell: its soft-clamped pixel error plus the depth prior."""
     terms_N = clamp_px * torch.tanh(err_N / clamp_px)
@@ -73,11 +78,7 @@ def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
     loss_valid = _valid_terms(cam_N3[valid_N], err_N[valid_N], clamp_px, cfg).sum()
     invalid_N = ~valid_N
-    if invalid_N.any():
-        target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
-        loss_invalid = (cam_N3[invalid_N] - target_M3).abs().sum()
-    else:
-        loss_invalid = cam_N3.new_zeros(())
+    loss_invalid = _invalid_terms(cam_N3[invalid_N], pixel_N2[invalid_N], K_N33[invalid_N], cfg).sum()
     return (loss_valid + loss_invalid) / pred_world_N3.shape[0], valid_N
 
 
@@ -90,6 +91,5 @@ def reprojection_loss_per_cell(pred_world_N3: torch.Tensor, pixel_N2: torch.Tens
     loss_N = _valid_terms(cam_N3, err_N, clamp_px, cfg)
     invalid_N = ~valid_N
     if invalid_N.any():
-        target_M3 = _proxy_targets(pixel_N2[invalid_N], K_N33[invalid_N], cfg)
-        loss_N[invalid_N] = (cam_N3[invalid_N] - target_M3).abs().sum(dim=1)
+        loss_N[invalid_N] = _invalid_terms(cam_N3[invalid_N], pixel_N2[invalid_N], K_N33[invalid_N], cfg)
     return loss_N
