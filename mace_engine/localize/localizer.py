@@ -70,9 +70,10 @@ class Localizer:
 
     @torch.no_grad()
     def ranking(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[list[int], np.ndarray]:
-        """The experts in the gate's order (most probable first) and its probabilities ``(K,)``."""
+        """The experts in the gate's order (most probable first) and its probabilities ``(K,)``; without a gate
+        (a one-expert map) expert 0 with probability 1."""
         if self.gate is None:
-            return list(range(len(self.map.experts))), np.full(len(self.map.experts), 1.0 / len(self.map.experts))
+            return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0]
         p_K = self.gate.probs(embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])[0]
         return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy()
 
@@ -99,7 +100,7 @@ class Localizer:
         cells = self.cells(image_HW3, *feats.shape[1:])
         t1 = time.perf_counter()
         order, probs_K = self.ranking(feats, cells[0] if self.gate else None)
-        conf = float(probs_K[order[0]]) if self.gate else 1.0
+        conf = float(probs_K[order[0]])
         t2 = time.perf_counter()
         pts_N3 = self.expert_points(feats, order[0])
         t3 = time.perf_counter()
