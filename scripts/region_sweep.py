@@ -4,7 +4,8 @@ usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std
 
 Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
 train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields),
-``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M).
+``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
+fields of the buffer, e.g. ``{"max_tilt_deg": 10}``).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np, torch
 from mace_engine.data import load_capture
 from mace_engine.encoders import make_encoder
+from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.buffer import BufferConfig, build_buffer, TrainingBuffer
 from mace_engine.train.partition import partition_cameras
 from mace_engine.train.mapping import MapConfig, _train_expert, working_short_side
@@ -57,10 +59,14 @@ size = int(extra.get("buffer_size", BufferConfig().size))
 bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == native else f"buf_{min_std:g}_{short}.pt")
 if size != BufferConfig().size:
     bufp = bufp.with_name(f"{bufp.stem}_{size}.pt")
+aug = extra.get("augment", {})
+if aug:
+    bufp = bufp.with_name(bufp.stem + "_" + "_".join(f"{k}{v:g}" for k, v in sorted(aug.items())) + ".pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
-    buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size), seed=0)
+    buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size,
+                                                   augment=replace(AugmentConfig(), **aug)), seed=0)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
 train_extra = dict(extra.get("train", {}))

@@ -108,14 +108,19 @@ def test_augmentation_is_an_exact_camera_rotation():
     uv = (K @ X)[:2] / X[2]
     img = np.zeros((H, W, 3), np.uint8)
     img[int(round(uv[1])) - 1:int(round(uv[1])) + 2, int(round(uv[0])) - 1:int(round(uv[0])) + 2] = 255
-    cfg = AugmentConfig(brightness=0.0, contrast=0.0)
-    for _ in range(5):
-        v = augment(img, K, w2c, cfg, rng)
-        Xc = v.w2c_44[:3, :3] @ X + v.w2c_44[:3, 3]
-        uv2 = (v.K_33 @ Xc)[:2] / Xc[2]
-        ys, xs = np.nonzero(v.image_HW3[:, :, 0] > 60)
-        assert math.hypot(xs.mean() - uv2[0], ys.mean() - uv2[1]) < 1.0
-        assert v.mask_HW.shape == v.image_HW3.shape[:2]
+    # ACE's in-plane rotation, then also yaw and pitch (the point stays inside the view at 8 degrees)
+    for cfg in (AugmentConfig(brightness=0.0, contrast=0.0),
+                AugmentConfig(brightness=0.0, contrast=0.0, max_tilt_deg=8.0)):
+        tilts = []
+        for _ in range(5):
+            v = augment(img, K, w2c, cfg, rng)
+            Xc = v.w2c_44[:3, :3] @ X + v.w2c_44[:3, 3]
+            uv2 = (v.K_33 @ Xc)[:2] / Xc[2]
+            ys, xs = np.nonzero(v.image_HW3[:, :, 0] > 60)
+            assert math.hypot(xs.mean() - uv2[0], ys.mean() - uv2[1]) < 1.0
+            assert v.mask_HW.shape == v.image_HW3.shape[:2]
+            tilts.append(abs(v.w2c_44[2, :2]).max())  # the optical axis leaves the z axis only when tilted
+        assert (max(tilts) > 0.02) == (cfg.max_tilt_deg > 0)
 
 
 def test_valid_cells_need_the_whole_block_inside():

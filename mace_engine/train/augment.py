@@ -1,8 +1,11 @@
-"""ACE's mapping augmentations, done exactly: random scale and in-plane rotation as a camera rotation.
+"""ACE's mapping augmentations, done exactly: random scale and rotation as a camera rotation.
 
-Rotating the camera by ``theta`` about its optical axis and rescaling the image maps pixels by the
-homography ``H = K' Rz(theta) K^-1`` (exact for any K, also fx != fy), and the world-to-camera pose by
-``w2c' = Rz(theta) w2c``. Pixels that come from outside the source image are masked out.
+Rotating the camera by ``R`` about its centre and rescaling the image maps pixels by the homography
+``H = K' R K^-1`` (exact for any K, also fx != fy, and for any scene depth since the centre does not
+move), and the world-to-camera pose by ``w2c' = R w2c``. ACE rotates about the optical axis only
+(``Rz(theta)``); ``max_tilt_deg`` also turns the camera left/right and up/down (yaw and pitch), the
+way a query taken from another heading sees the same façade. Pixels from outside the source image are
+masked out.
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from mace_engine.data.images import scale_intrinsics
 class AugmentConfig:
     scale_min: float = 2 / 3
     scale_max: float = 3 / 2
-    max_rotation_deg: float = 15.0
+    max_rotation_deg: float = 15.0  # in-plane (about the optical axis), as ACE
+    max_tilt_deg: float = 0.0       # yaw and pitch of the camera about its centre, each uniform in +-
     brightness: float = 0.1  # multiplicative jitter 1 +- brightness
     contrast: float = 0.1    # jitter of the deviation from the mean grey 1 +- contrast
 
@@ -37,6 +41,16 @@ def rot_z(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def rot_x(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
 def augment(image_HW3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, cfg: AugmentConfig,
             rng: np.random.Generator) -> AugmentedView:
     H, W = image_HW3.shape[:2]
@@ -45,6 +59,9 @@ def augment(image_HW3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, cfg: Au
     size = (max(8, round(W * scale)), max(8, round(H * scale)))
     K_new = scale_intrinsics(K_33, (W, H), size)
     R = rot_z(theta)
+    if cfg.max_tilt_deg > 0:  # drawn after theta, so max_tilt_deg = 0 keeps the old random stream
+        yaw, pitch = np.radians(rng.uniform(-cfg.max_tilt_deg, cfg.max_tilt_deg, size=2))
+        R = rot_x(pitch) @ rot_y(yaw) @ R
     Hmat = K_new @ R @ np.linalg.inv(K_33)
     out = cv2.warpPerspective(image_HW3, Hmat, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     mask = cv2.warpPerspective(np.ones((H, W), np.uint8), Hmat, size, flags=cv2.INTER_NEAREST,
