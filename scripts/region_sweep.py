@@ -66,7 +66,7 @@ if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
     buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size,
-                                                   augment=replace(AugmentConfig(), **aug)), seed=0)
+                                            augment=replace(AugmentConfig(), **aug)), seed=0)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
 train_extra = dict(extra.get("train", {}))
