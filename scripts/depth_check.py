@@ -27,9 +27,9 @@ from mace_engine.model.mapfile import load_map
 DEPTH_BINS_M = ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf))
 
 
-def frame_cells(loc: Localizer, frame, data: Path, split: str):
-    """(true depth M, 3D error M, reprojection error px M, depth ratio M) over the frame's textured cells
-    with a rendered depth."""
+def cell_points(loc: Localizer, frame, data: Path, split: str):
+    """(working image ``(H, W, 3)``, K, pixels ``(M, 2)``, true world points ``(M, 3)``, the routed expert's
+    world points ``(M, 3)``) over the frame's textured cells with a rendered depth (z > 0)."""
     image, K = load_frame_image(frame, loc.map.short_side)
     feats, pts_N3, _, _ = loc.predict(image)
     keep_N, pix_M2 = loc.cells(image, *feats.shape[1:])
@@ -39,12 +39,19 @@ def frame_cells(loc: Localizer, frame, data: Path, split: str):
     u = np.clip(np.round(pix_M2[:, 0]).astype(int), 0, image.shape[1] - 1)
     v = np.clip(np.round(pix_M2[:, 1]).astype(int), 0, image.shape[0] - 1)
     z_M = depth[v, u]
-    true_M3 = backproject_depth(K, frame.c2w_44, pix_M2, z_M)
-    pred_M3 = pts_N3.numpy()[keep_N]
+    ok = z_M > 0
+    true_M3 = backproject_depth(K, frame.c2w_44, pix_M2[ok], z_M[ok])
+    return image, K, pix_M2[ok], true_M3, pts_N3.numpy()[keep_N][ok]
+
+
+def frame_cells(loc: Localizer, frame, data: Path, split: str):
+    """(true depth M, 3D error M, reprojection error px M, depth ratio M) over the frame's textured cells
+    with a rendered depth."""
+    _, K, pix_M2, true_M3, pred_M3 = cell_points(loc, frame, data, split)
+    _, z_M = project_points(K, frame.c2w_44, true_M3)
     proj_M2, pred_z_M = project_points(K, frame.c2w_44, pred_M3)
     reproj_M = np.abs(proj_M2 - pix_M2).sum(axis=1)
-    ok = z_M > 0
-    return (z_M[ok], np.linalg.norm(pred_M3 - true_M3, axis=1)[ok], reproj_M[ok], pred_z_M[ok] / z_M[ok])
+    return z_M, np.linalg.norm(pred_M3 - true_M3, axis=1), reproj_M, pred_z_M / z_M
 
 
 def main() -> None:

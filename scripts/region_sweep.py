@@ -5,7 +5,9 @@ usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std
 Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
 train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields),
 ``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
-fields of the buffer, e.g. ``{"max_tilt_deg": 10}``).
+fields of the buffer, e.g. ``{"max_tilt_deg": 10}``), ``depth`` (true: also the median ratio of predicted to
+rendered camera-frame depth per true-depth bin over the frames' cells, as ``scripts/depth_check.py``
+computes it: the expert's depth bias).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
@@ -89,7 +91,15 @@ if extra.get("save"):  # keep the one-expert map (e.g. for a per-cell error chec
 loc = Localizer(m, enc, **({"pnp": PnPConfig(**extra["pnp"])} if "pnp" in extra else {}))
 qpos = np.array([q.c2w_44[:3, 3] for q in queries])
 near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]
-def run(fs, split_border=False):
+def depth_ratios(fs, split):
+    """Median predicted / true camera-frame depth per true-depth bin (m) over the frames' cells."""
+    from depth_check import DEPTH_BINS_M, frame_cells  # scripts/ is on sys.path when this script runs
+    z, _, _, ratio = (np.concatenate(p) for p in zip(*[frame_cells(loc, f, DATA, split) for f in fs]))
+    return {f"{lo}-{hi}": round(float(np.median(ratio[(z >= lo) & (z < hi)])), 3)
+            for lo, hi in DEPTH_BINS_M if ((z >= lo) & (z < hi)).any()}
+
+
+def run(fs, split, split_border=False):
     out = []
     for f in fs:
         im, K = load_frame_image(f, short)
@@ -98,16 +108,16 @@ def run(fs, split_border=False):
         out.append((r.pnp.localized, e[0] * 100, e[1], r.pnp.inlier_ratio))
     a = np.array(out, dtype=float)
     ok = a[:, 0] > 0
-    res = {}
+    res = {"depth_ratio": depth_ratios(fs, split)} if extra.get("depth") else {}
     if split_border:  # queries within / beyond 10 m of another region's nearest camera: medians cm
         d = nearest_m(np.array([f.c2w_44[:3, 3] for f in fs]), pos[labels != C])
-        res = {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
+        res |= {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
                "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
                "n_border": int((d <= 10).sum())}
     return {**res, "n": len(a), "loc": 100 * ok.mean(), "in25": 100 * np.mean(ok & (a[:, 1] <= 25) & (a[:, 2] <= 2)),
             "in50": 100 * np.mean((a[:, 1] <= 50) & (a[:, 2] <= 5)),
             "med_cm": float(np.median(a[:, 1])), "med_deg": float(np.median(a[:, 2])), "ratio": float(np.median(a[:, 3]))}
-mres = run([frames[i] for i in np.nonzero(labels == C)[0][::8]])
-qres = run([q for q, n in zip(queries, near) if n == C], split_border=True)
+mres = run([frames[i] for i in np.nonzero(labels == C)[0][::8]], "train")
+qres = run([q for q, n in zip(queries, near) if n == C], "test", split_border=True)
 print("RESULT", json.dumps({"C": C, "its": its, "noise": noise, "width": width, "extra": extra, "train_s": round(t_train),
                             "map": mres, "query": qres}))
