@@ -112,8 +112,8 @@ def run(fs, split, split_border=False):
     if split_border:  # queries within / beyond 10 m of another region's nearest camera: medians cm
         d = nearest_m(np.array([f.c2w_44[:3, 3] for f in fs]), pos[labels != C])
         res |= {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
-               "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
-               "n_border": int((d <= 10).sum())}
+                "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
+                "n_border": int((d <= 10).sum())}
     return {**res, "n": len(a), "loc": 100 * ok.mean(), "in25": 100 * np.mean(ok & (a[:, 1] <= 25) & (a[:, 2] <= 2)),
             "in50": 100 * np.mean((a[:, 1] <= 50) & (a[:, 2] <= 5)),
             "med_cm": float(np.median(a[:, 1])), "med_deg": float(np.median(a[:, 2])), "ratio": float(np.median(a[:, 3]))}
