@@ -7,7 +7,8 @@ train on other regions' frames within that many metres of this region's cameras)
 ``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
 fields of the buffer, e.g. ``{"max_tilt_deg": 10}``), ``depth`` (true: also the median ratio of predicted to
 rendered camera-frame depth per true-depth bin over the frames' cells, as ``scripts/depth_check.py``
-computes it: the expert's depth bias).
+computes it: the expert's depth bias), ``tri`` (TriangulationConfig fields, ``{}`` for its defaults: the
+buffer's cells get triangulated depth targets; weigh them with ``{"train": {"loss": {"triangulation": W}}}``).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
@@ -64,11 +65,24 @@ if size != BufferConfig().size:
 aug = extra.get("augment", {})
 if aug:
     bufp = bufp.with_name(bufp.stem + "_" + "_".join(f"{k}{v:g}" for k, v in sorted(aug.items())) + ".pt")
+tri = extra.get("tri")  # TriangulationConfig fields ({} for the defaults): cells get triangulated depth targets
+if tri is not None:  # keyed on every field, so a changed default does not reuse a stale buffer
+    from dataclasses import asdict
+    from mace_engine.train.triangulate import TriangulationConfig
+    tri_key = "_".join(f"{k}{v:g}" for k, v in sorted(asdict(TriangulationConfig(**tri)).items()))
+    bufp = bufp.with_name(f"{bufp.stem}_tri_{tri_key}.pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
+    points = None
+    if tri is not None:
+        from mace_engine.train.buffer import load_images
+        from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
+        ims = load_images(frames, short)
+        points = triangulate_frames([i for i, _, _ in ims], [K for _, K, _ in ims], np.stack([f.c2w_44 for f in frames]),
+                                    TriangulationConfig(**tri))
     buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size,
-                                            augment=replace(AugmentConfig(), **aug)), seed=0)
+                                            augment=replace(AugmentConfig(), **aug)), seed=0, points_F=points)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
 train_extra = dict(extra.get("train", {}))

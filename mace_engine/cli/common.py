@@ -47,6 +47,10 @@ def add_mapping_options(p: argparse.ArgumentParser) -> None:
                    help="loss per unit of depth pulling predicted depths toward the proxy depth (10 units), so "
                         "depths the views leave free do not drift away; 0 = ACE's loss "
                         f"(default {d.train.loss.depth_prior:g})")
+    p.add_argument("--triangulation", type=float, default=d.train.loss.triangulation,
+                   help="loss (px) per unit of relative depth error against depths triangulated from the mapping "
+                        "photos' keypoints and poses (neighbouring frames, XFeat matches); 0 = none "
+                        f"(default {d.train.loss.triangulation:g})")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
@@ -64,7 +68,8 @@ def mapping_config(args: argparse.Namespace):
     bf16 = False if getattr(args, "no_bf16", False) else bf16_from_precision(args.precision)
     train = dataclasses.replace(d.train, iterations=args.iterations, batch=args.batch,
                                 feature_noise=args.feature_noise, bf16=bf16, seed=args.seed,  # noise None: auto
-                                loss=dataclasses.replace(d.train.loss, depth_prior=args.depth_prior))
+                                loss=dataclasses.replace(d.train.loss, depth_prior=args.depth_prior,
+                                                         triangulation=args.triangulation))
     buffer = dataclasses.replace(d.buffer, size=args.buffer, short_side=args.short_side or d.buffer.short_side,
                                  min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, seed=args.seed)

@@ -2,7 +2,9 @@
 pixel, and per view the world-to-camera pose and K (stored once per view, not per cell).
 
 Features are stored in fp16. A cell is kept only when its whole 8x8 block lies inside the source image
-after augmentation, and (``min_cell_std`` > 0) when it sees texture (``encoders.texture``).
+after augmentation, and (``min_cell_std`` > 0) when it sees texture (``encoders.texture``). Given the
+mapping frames' triangulated keypoints (``train.triangulate``), a cell also gets the world point of the
+keypoint nearest its centre (within half a stride) as a depth target, NaN where it has none.
 """
 from __future__ import annotations
 
@@ -47,13 +49,15 @@ class TrainingBuffer:
     w2c_V34: torch.Tensor       # float32, world-to-camera of each augmented view
     K_V33: torch.Tensor         # float32
     frame_V: torch.Tensor       # int64, index of the source frame of each view
+    target_N3: torch.Tensor | None = None  # float32 world point of a triangulated keypoint, NaN: none
 
     def __len__(self) -> int:
         return self.feats_NC.shape[0]
 
     def memory_bytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in
-                   (self.feats_NC, self.pixel_N2, self.view_N, self.w2c_V34, self.K_V33, self.frame_V))
+                   (self.feats_NC, self.pixel_N2, self.view_N, self.w2c_V34, self.K_V33, self.frame_V, self.target_N3)
+                   if t is not None)
 
 
 def load_images(frames: list[Frame], short_side: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -79,11 +83,31 @@ def valid_cells(mask_HW: np.ndarray) -> torch.Tensor:
     return (-F.max_pool2d(-m, STRIDE))[0, 0] > 0.5
 
 
+def cell_targets(points_M3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, h: int, w: int,
+                 offset_px: float) -> torch.Tensor:
+    """``(h * w, 3)`` world points assigned to a view's cells: each projected point goes to the cell whose
+    centre is nearest, the nearest point winning where several share a cell; NaN where none."""
+    out_hw3 = np.full((h, w, 3), np.nan, dtype=np.float32)
+    if len(points_M3):
+        cam_M3 = points_M3 @ w2c_44[:3, :3].T + w2c_44[:3, 3]
+        front = cam_M3[:, 2] > 1e-9
+        px_M2 = (cam_M3[front] @ K_33.T)[:, :2] / cam_M3[front, 2:3]
+        cell_M2 = np.round((px_M2 - offset_px) / STRIDE).astype(np.int64)
+        inside = (cell_M2[:, 0] >= 0) & (cell_M2[:, 0] < w) & (cell_M2[:, 1] >= 0) & (cell_M2[:, 1] < h)
+        dist_M = np.abs(px_M2 - (cell_M2 * STRIDE + offset_px)).sum(axis=1)
+        order = np.argsort(-dist_M[inside])  # farthest first, so the nearest point is written last
+        c = cell_M2[inside][order]
+        out_hw3[c[:, 1], c[:, 0]] = points_M3[front][inside][order]
+    return torch.from_numpy(out_hw3.reshape(-1, 3))
+
+
 def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed: int = 0,
-                 images=None) -> TrainingBuffer:
+                 images=None, points_F: list | None = None) -> TrainingBuffer:
+    """``points_F``: per frame, ``train.triangulate.FramePoints`` (world points) for the cells' depth
+    targets; None: no targets."""
     rng = np.random.default_rng(seed)
     images = images if images is not None else load_images(frames, cfg.short_side)
-    feats, pixels, views = [], [], []
+    feats, pixels, views, targets = [], [], [], []
     w2cs, Ks, frame_ids = [], [], []
     n = 0
     passes = 0
@@ -105,6 +129,9 @@ def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed:
                 feats.append(f_NC[perm].half())
                 pixels.append(px_hw2.reshape(-1, 2)[sel][perm])
                 views.append(torch.full((take,), len(w2cs), dtype=torch.int64))
+                if points_F is not None:
+                    tgt_N3 = cell_targets(points_F[idx].points_M3, v.K_33, v.w2c_44, h, w, encoder.cell_offset_px)
+                    targets.append(tgt_N3[sel][perm])
                 w2cs.append(torch.from_numpy(v.w2c_44[:3, :4]).float())
                 Ks.append(torch.from_numpy(v.K_33).float())
                 frame_ids.append(int(idx))
@@ -113,7 +140,11 @@ def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed:
                 if n >= cfg.size:
                     break
     buf = TrainingBuffer(torch.cat(feats), torch.cat(pixels), torch.cat(views), torch.stack(w2cs),
-                         torch.stack(Ks), torch.tensor(frame_ids, dtype=torch.int64))
+                         torch.stack(Ks), torch.tensor(frame_ids, dtype=torch.int64),
+                         torch.cat(targets) if points_F is not None else None)
     log.info("training buffer: %d cells from %d augmented views (%d passes), %.1f MB",
              len(buf), len(w2cs), passes, buf.memory_bytes() / 1e6)
+    if buf.target_N3 is not None:
+        log.info("triangulated depth targets on %.1f %% of the cells",
+                 100 * torch.isfinite(buf.target_N3[:, 0]).float().mean().item())
     return buf

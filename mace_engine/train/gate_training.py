@@ -88,8 +88,8 @@ def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor]) -> tuple[to
 
 
 #: The targets compare how well each expert explains an image: reprojection only, no depth prior (a
-#: training regulariser, not evidence).
-TARGET_LOSS = LossConfig(depth_prior=0.0)
+#: training regulariser, not evidence) and no triangulation term (not every cell has a target).
+TARGET_LOSS = LossConfig(depth_prior=0.0, triangulation=0.0)
 
 
 @torch.no_grad()

@@ -76,8 +76,9 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
                 preds_KN3 = torch.stack([e.points(feats).float() for e in experts])
             pred_N3 = torch.einsum("nk,knc->nc", alpha_NK, preds_KN3)
             view = buf.view_N[rows]
+            target = buf.target_N3[rows] if buf.target_N3 is not None else None
             loss, valid = reprojection_loss(pred_N3, buf.pixel_N2[rows], buf.w2c_V34[view], buf.K_V33[view],
-                                            cfg.clamp_px, cfg.loss)
+                                            cfg.clamp_px, cfg.loss, target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

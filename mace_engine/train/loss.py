@@ -6,7 +6,9 @@ L1 pixel error goes through a tanh soft clamp ``c * tanh(e / c)`` whose width ``
 too close to the camera (z < ``depth_min``), too far (z > ``depth_max``) or off by more than
 ``max_reproj_px`` are pulled (L1, in the camera frame) toward a proxy point ``proxy_depth`` along
 their pixel's ray instead. Valid cells also pay ``depth_prior`` per unit of |z - proxy_depth| (a depth
-prior; 0 gives ACE's loss exactly). Distances are in the capture's unit.
+prior; 0 gives ACE's loss exactly). Valid cells with a triangulated target point (``train.triangulate``)
+also pay ``triangulation`` per unit of relative depth error |z - z_t| / z_t, z_t the target's
+camera-frame depth. Distances are in the capture's unit.
 """
 from __future__ import annotations
 
@@ -33,6 +35,13 @@ class LossConfig:
     #: 0 -> 65 / 62 cm (seeds 0 / 1), 0.02 -> 56, 0.05 -> 53 / 48, 0.1 -> 54, 0.2 -> 57 cm; region 1
     #: 240 -> 34 cm (README, "Depth prior"). 0: ACE's loss.
     depth_prior: float = 0.05
+    #: Loss (px) per unit of relative depth error against a cell's triangulated target, where it has one
+    #: (``train.triangulate``: keypoints of neighbouring mapping frames triangulated with the poses). The
+    #: depth the views leave free was the default town's remaining error; one region's expert (1200 steps),
+    #: its queries: 10 -> 36.9 cm, 40 -> 35.0 / 28.9 cm (seeds 0 / 1), 120 -> 38.7 cm, against 50.4 / 46.3 cm
+    #: without; the K = 4 map at 6000 iterations 49.6 -> 24.6 cm (README, "Triangulated depth targets").
+    #: 0: no term (ACE's loss plus the prior).
+    triangulation: float = 40.0
 
 
 def soft_clamp_width(progress: float, cfg: LossConfig) -> float:
@@ -63,20 +72,36 @@ def _invalid_terms(cam_M3, pixel_M2, K_M33, cfg: LossConfig):
     return (cam_M3 - _proxy_targets(pixel_M2, K_M33, cfg)).abs().sum(dim=1)
 
 
-def _valid_terms(cam_N3, err_N, clamp_px: float, cfg: LossConfig):
-    """(N,) the term of a valid cell: its soft-clamped pixel error plus the depth prior."""
+def _target_depths(target_N3, w2c_N34):
+    """(N,) camera-frame depth of each cell's target point (NaN where it has none)."""
+    return torch.einsum("nj,nj->n", w2c_N34[:, 2, :3], target_N3) + w2c_N34[:, 2, 3]
+
+
+def _valid_terms(cam_N3, err_N, clamp_px: float, cfg: LossConfig, target_z_N=None):
+    """(N,) the term of a valid cell: its soft-clamped pixel error plus the depth prior (and the
+    triangulation term where ``target_z_N`` is finite)."""
     terms_N = clamp_px * torch.tanh(err_N / clamp_px)
     if cfg.depth_prior > 0:
         terms_N = terms_N + cfg.depth_prior * (cam_N3[:, 2] - cfg.proxy_depth).abs()
+    if cfg.triangulation > 0 and target_z_N is not None:
+        has = torch.isfinite(target_z_N) & (target_z_N > cfg.depth_min)
+        # Cells without a target get their own depth as one, a zero term: a NaN in an unselected
+        # torch.where branch would still turn the gradient into NaN.
+        z_t = torch.where(has, target_z_N, cam_N3[:, 2].detach())
+        terms_N = terms_N + cfg.triangulation * (cam_N3[:, 2] - z_t).abs() / z_t.clamp(min=cfg.depth_min)
     return terms_N
 
 
 def reprojection_loss(pred_world_N3: torch.Tensor, pixel_N2: torch.Tensor, w2c_N34: torch.Tensor,
-                      K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig()
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean loss over the batch, and the per-cell validity mask (bool, N)."""
+                      K_N33: torch.Tensor, clamp_px: float, cfg: LossConfig = LossConfig(),
+                      target_N3: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean loss over the batch, and the per-cell validity mask (bool, N). ``target_N3``: world points of
+    triangulated targets (NaN rows: none), used when ``cfg.triangulation`` > 0."""
     cam_N3, err_N, valid_N = _project(pred_world_N3, pixel_N2, w2c_N34, K_N33, cfg)
-    loss_valid = _valid_terms(cam_N3[valid_N], err_N[valid_N], clamp_px, cfg).sum()
+    target_z_N = None
+    if target_N3 is not None and cfg.triangulation > 0:
+        target_z_N = _target_depths(target_N3, w2c_N34)[valid_N]
+    loss_valid = _valid_terms(cam_N3[valid_N], err_N[valid_N], clamp_px, cfg, target_z_N).sum()
     invalid_N = ~valid_N
     loss_invalid = _invalid_terms(cam_N3[invalid_N], pixel_N2[invalid_N], K_N33[invalid_N], cfg).sum()
     return (loss_valid + loss_invalid) / pred_world_N3.shape[0], valid_N

@@ -25,12 +25,13 @@ from mace_engine.model.kmeans import kmeans
 from mace_engine.model.mapfile import SceneMap, save_map
 from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
-from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer
+from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer, load_images
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
                                              rows_per_view, train_gate, view_embeddings)
 from mace_engine.train.joint import JointConfig, train_joint
 from mace_engine.train.partition import auto_experts, partition_cameras
 from mace_engine.train.trainer import TrainConfig, train_head
+from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,8 @@ class MapConfig:
     gate: GateTrainConfig = field(default_factory=GateTrainConfig)
     joint: JointConfig = field(default_factory=JointConfig)
     joint_fraction: float = 0.2
+    #: How the cells' depth targets are triangulated (used when ``train.loss.triangulation`` > 0).
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     seed: int = 0
 
 
@@ -124,11 +127,20 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     positions = capture.camera_centers("train")
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)
-    buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed)
+    images = load_images(frames, cfg.buffer.short_side)
+    points, t_tri = None, 0.0
+    if cfg.train.loss.triangulation > 0:
+        t1 = time.perf_counter()
+        points = triangulate_frames([im for im, _, _ in images], [K for _, K, _ in images],
+                                    np.stack([f.c2w_44 for f in frames]), cfg.triangulation)
+        t_tri = time.perf_counter() - t1
+    buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed, images=images, points_F=points)
     t_buffer = time.perf_counter() - t0
     K = cfg.experts if cfg.experts > 0 else auto_experts(positions)
     labels, _ = partition_cameras(positions, K, cfg.seed)
-    stats = {"buffer_s": t_buffer, "buffer_cells": len(buf), "buffer_mb": buf.memory_bytes() / 1e6,
+    stats = {"buffer_s": t_buffer, "triangulation_s": t_tri, "buffer_cells": len(buf),
+             "buffer_mb": buf.memory_bytes() / 1e6,
+             "triangulated_points": int(sum(len(p.points_M3) for p in points)) if points is not None else 0,
              "cluster_sizes": np.bincount(labels, minlength=K).tolist()}
     if K == 1:
         heads, gate_info, routed = [_train_expert(encoder, buf, positions, None, cfg, cfg.train.iterations, stats)], None, labels

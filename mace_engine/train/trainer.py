@@ -80,8 +80,9 @@ def train_head(head: ExpertHead, buf: TrainingBuffer, cfg: TrainConfig, rows: to
                 feats_NC = feats_NC + cfg.feature_noise * std_C * torch.randn(feats_NC.shape, generator=gen)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 pred_N3 = head.points(feats_NC)
+            target = buf.target_N3[idx] if buf.target_N3 is not None else None
             loss, valid = reprojection_loss(pred_N3.float(), buf.pixel_N2[idx], buf.w2c_V34[view], buf.K_V33[view],
-                                            clamp, cfg.loss)
+                                            clamp, cfg.loss, target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
