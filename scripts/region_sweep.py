@@ -74,7 +74,7 @@ if tri is not None:  # keyed on every field, so a changed default does not reuse
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
-    points = None
+    points, ims = None, None
     if tri is not None:
         from mace_engine.train.buffer import load_images
         from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
@@ -82,7 +82,8 @@ else:
         points = triangulate_frames([i for i, _, _ in ims], [K for _, K, _ in ims], np.stack([f.c2w_44 for f in frames]),
                                     TriangulationConfig(**tri))
     buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size,
-                                            augment=replace(AugmentConfig(), **aug)), seed=0, points_F=points)
+                                            augment=replace(AugmentConfig(), **aug)), seed=0, images=ims,
+                       points_F=points)
     torch.save(buf.__dict__, bufp)
 C = int(sys.argv[1]); its = int(sys.argv[2]); noise = float(sys.argv[3]); width = int(sys.argv[4])
 train_extra = dict(extra.get("train", {}))

@@ -11,8 +11,8 @@ import torch
 from export.conventions import invert_rigid, project_points
 from mace_engine.train.buffer import cell_targets
 from mace_engine.train.loss import LossConfig, reprojection_loss
-from mace_engine.train.triangulate import (TriangulationConfig, fundamental, mutual_matches, neighbour_pairs,
-                                           sampson_px, triangulate_frames, triangulate_pair)
+from mace_engine.train.triangulate import (TriangulationConfig, detect, fundamental, mutual_matches, neighbour_pairs,
+                                           pair_depths, sampson_px, triangulate_frames, triangulate_pair)
 
 K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
 
@@ -35,10 +35,11 @@ def test_pair_triangulation_recovers_the_points_and_epipolar_distance_flags_wron
     a, b = _c2w([0, 0, 0]), _c2w([1.5, 0.2, 0.3], yaw_deg=5)
     X = _scene_points()
     xa, za = project_points(K, a, X)
-    xb, _ = project_points(K, b, X)
-    Xt, angle, err, z = triangulate_pair(K, a, xa, K, b, xb)
+    xb, zb = project_points(K, b, X)
+    Xt, angle, err, z, z_b = triangulate_pair(K, a, xa, K, b, xb)
     np.testing.assert_allclose(Xt, X, atol=1e-6)
     np.testing.assert_allclose(z, za, rtol=1e-9)
+    np.testing.assert_allclose(z_b, zb, rtol=1e-9)
     assert err.max() < 1e-6 and (angle > 2).all()
     F = fundamental(K, invert_rigid(a), K, invert_rigid(b))
     assert sampson_px(F, xa, xb).max() < 1e-6
@@ -100,6 +101,15 @@ def test_tiny_scene_triangulated_depths_agree_with_the_rendered_depth(tiny_scene
 
     frames = load_capture(tiny_scene).split("train")
     loaded = [load_frame_image(f, None) for f in frames]
+    # triangulate_frames matches a pair once for both frames: that needs pair_depths symmetric in them.
+    kps = detect([im for im, _ in loaded[:2]], TriangulationConfig().keypoints)
+    Ks, c2ws = [k for _, k in loaded[:2]], np.stack([f.c2w_44 for f in frames[:2]])
+    ab, ba = pair_depths(0, 1, kps, Ks, c2ws, TriangulationConfig()), pair_depths(1, 0, kps, Ks, c2ws, TriangulationConfig())
+    assert len(ab[0]) > 20
+    order_ab, order_ba = np.lexsort((ab[1], ab[0])), np.lexsort((ba[0], ba[1]))  # by frame 0's, then 1's index
+    np.testing.assert_array_equal(ab[0][order_ab], ba[1][order_ba])
+    np.testing.assert_array_equal(ab[1][order_ab], ba[0][order_ba])
+    np.testing.assert_allclose(ab[2][order_ab], ba[3][order_ba], rtol=1e-6)
     pts = triangulate_frames([im for im, _ in loaded], [k for _, k in loaded], np.stack([f.c2w_44 for f in frames]))
     ratios = []
     for f, (im, k), p in zip(frames, loaded, pts):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from export.conventions import backproject_depth, invert_rigid
+from export.conventions import backproject_depth, invert_rigid, project_points
 from mace_engine.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -126,8 +126,8 @@ def sampson_px(F_33: np.ndarray, xa_P2: np.ndarray, xb_P2: np.ndarray) -> np.nda
 
 def triangulate_pair(K_a, c2w_a_44, xa_P2, K_b, c2w_b_44, xb_P2):
     """Linear (DLT) triangulation of matched pixels ``xa``, ``xb``. Returns world points ``(P, 3)``, the
-    triangulation angle (deg, P), the larger reprojection error of the two views (px, P) and the depth in
-    view a (P)."""
+    triangulation angle (deg, P), the larger reprojection error of the two views (px, P; inf where the point
+    is behind either camera) and the depths in views a and b (P each)."""
     w2c_a, w2c_b = invert_rigid(c2w_a_44), invert_rigid(c2w_b_44)
     Pa, Pb = K_a @ w2c_a[:3], K_b @ w2c_b[:3]
     A_P43 = np.stack([xa_P2[:, :1] * Pa[2] - Pa[0], xa_P2[:, 1:] * Pa[2] - Pa[1],
@@ -136,47 +136,51 @@ def triangulate_pair(K_a, c2w_a_44, xa_P2, K_b, c2w_b_44, xb_P2):
     h_P4 = vt[:, -1]
     X_P3 = h_P4[:, :3] / np.where(np.abs(h_P4[:, 3:]) < 1e-12, 1e-12, h_P4[:, 3:])
     errs, depths = [], []
-    for K, w2c, x_P2 in ((K_a, w2c_a, xa_P2), (K_b, w2c_b, xb_P2)):
-        cam_P3 = X_P3 @ w2c[:3, :3].T + w2c[:3, 3]
-        z_P = cam_P3[:, 2]
-        px_P2 = (cam_P3 @ K.T)[:, :2] / np.where(np.abs(z_P) < 1e-12, 1e-12, z_P)[:, None]
+    for K, c2w, x_P2 in ((K_a, c2w_a_44, xa_P2), (K_b, c2w_b_44, xb_P2)):
+        with np.errstate(divide="ignore", invalid="ignore"):  # z = 0: rejected below
+            px_P2, z_P = project_points(K, c2w, X_P3)
         errs.append(np.where(z_P > 0, np.linalg.norm(px_P2 - x_P2, axis=1), np.inf))  # behind a camera: rejected
         depths.append(z_P)
     ra = X_P3 - c2w_a_44[:3, 3]
     rb = X_P3 - c2w_b_44[:3, 3]
     cos = np.einsum("pi,pi->p", ra, rb) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
-    return X_P3, np.degrees(np.arccos(np.clip(cos, -1, 1))), np.maximum(*errs), depths[0]
+    return X_P3, np.degrees(np.arccos(np.clip(cos, -1, 1))), np.maximum(*errs), depths[0], depths[1]
 
 
-def _frame_points(i: int, kps, Ks, c2ws, pairs: list[int], cfg: TriangulationConfig) -> FramePoints:
-    """Keypoints of frame ``i`` whose depth at least ``min_pairs`` neighbour pairs agree on."""
-    xa_N2, da_NC = kps[i]
-    depths: list[list[float]] = [[] for _ in range(len(xa_N2))]
-    w2c_i = invert_rigid(c2ws[i])
-    for j in pairs:
-        xb_M2, db_MC = kps[j]
-        m = mutual_matches(da_NC, db_MC, cfg.min_cosine)
-        if len(m) == 0:
-            continue
-        xa, xb = xa_N2[m[:, 0]], xb_M2[m[:, 1]]
-        ok = sampson_px(fundamental(Ks[i], w2c_i, Ks[j], invert_rigid(c2ws[j])), xa, xb) <= cfg.max_epipolar_px
-        if not ok.any():
-            continue
-        _, angle, err, z = triangulate_pair(Ks[i], c2ws[i], xa[ok], Ks[j], c2ws[j], xb[ok])
-        good = (angle >= cfg.min_angle_deg) & (err <= cfg.max_reproj_px) & (z > 0)
-        for a, zz in zip(m[ok][good, 0], z[good]):
-            depths[a].append(float(zz))
+def pair_depths(a: int, b: int, kps, Ks, c2ws, cfg: TriangulationConfig):
+    """Keypoints of frames ``a`` and ``b`` that match and triangulate well: indices into each frame's
+    keypoints and the point's depth in each view, ``(idx_a_P, idx_b_P, z_a_P, z_b_P)``. Symmetric in a and
+    b (mutual matches, Sampson distance, DLT and the larger reprojection error all are), so one call serves
+    both frames."""
+    empty = (np.zeros(0, dtype=np.int64),) * 2 + (np.zeros(0),) * 2
+    (xa_N2, da_NC), (xb_M2, db_MC) = kps[a], kps[b]
+    m = mutual_matches(da_NC, db_MC, cfg.min_cosine)
+    if len(m) == 0:
+        return empty
+    xa, xb = xa_N2[m[:, 0]], xb_M2[m[:, 1]]
+    F_33 = fundamental(Ks[a], invert_rigid(c2ws[a]), Ks[b], invert_rigid(c2ws[b]))
+    m = m[sampson_px(F_33, xa, xb) <= cfg.max_epipolar_px]
+    if len(m) == 0:
+        return empty
+    _, angle, err, z_a, z_b = triangulate_pair(Ks[a], c2ws[a], xa_N2[m[:, 0]], Ks[b], c2ws[b], xb_M2[m[:, 1]])
+    good = (angle >= cfg.min_angle_deg) & (err <= cfg.max_reproj_px) & (z_a > 0) & (z_b > 0)
+    return m[good, 0], m[good, 1], z_a[good], z_b[good]
+
+
+def _agreed_points(i: int, kps, Ks, c2ws, depths: list[list[float]], cfg: TriangulationConfig) -> FramePoints:
+    """Keypoints of frame ``i`` whose depth at least ``min_pairs`` neighbour pairs agree on (``depths``:
+    per keypoint, the depths its pairs gave)."""
     keep, zs = [], []
-    for a, ds in enumerate(depths):
+    for k, ds in enumerate(depths):
         if len(ds) < cfg.min_pairs:
             continue
         z_med = float(np.median(ds))
         if np.sum(np.abs(np.asarray(ds) - z_med) <= cfg.agree * z_med) >= cfg.min_pairs:
-            keep.append(a)
+            keep.append(k)
             zs.append(z_med)
     if not keep:
         return FramePoints(np.zeros((0, 2)), np.zeros((0, 3)))
-    px = xa_N2[keep]
+    px = kps[i][0][keep]
     return FramePoints(px, backproject_depth(Ks[i], c2ws[i], px, np.asarray(zs)))
 
 
@@ -187,10 +191,24 @@ def triangulate_frames(images_HW3: list[np.ndarray], Ks_F33: list[np.ndarray], c
     c2ws_F44 = np.asarray(c2ws_F44, dtype=np.float64)
     kps = detect(images_HW3, cfg.keypoints)
     pairs = neighbour_pairs(c2ws_F44, cfg)
+    pair_sets = [set(p) for p in pairs]
+    # A pair both of whose frames list each other is matched once; its result waits for the later frame.
+    waiting: dict[tuple[int, int], tuple] = {}
     out = []
     with Progress("triangulate", len(images_HW3)) as bar:
         for i in range(len(images_HW3)):
-            out.append(_frame_points(i, kps, Ks_F33, c2ws_F44, pairs[i], cfg))
+            depths: list[list[float]] = [[] for _ in range(len(kps[i][0]))]
+            for j in pairs[i]:
+                key = (min(i, j), max(i, j))
+                res = waiting.pop(key, None)
+                if res is None:
+                    res = pair_depths(*key, kps, Ks_F33, c2ws_F44, cfg)
+                    if j > i and i in pair_sets[j]:
+                        waiting[key] = res
+                idx_P, z_P = (res[0], res[2]) if i == key[0] else (res[1], res[3])
+                for k, z in zip(idx_P.tolist(), z_P.tolist()):
+                    depths[k].append(z)
+            out.append(_agreed_points(i, kps, Ks_F33, c2ws_F44, depths, cfg))
             bar.update_to(i + 1)
     n = np.array([len(p.pixels_M2) for p in out])
     log.info("triangulated %d keypoints over %d frames (median %d per frame)", n.sum(), len(n), int(np.median(n)))
