@@ -62,6 +62,10 @@ def test_neighbours_exclude_the_frame_itself_and_cameras_facing_away():
     c2w = np.stack([_c2w([0, 0, 0]), _c2w([1, 0, 0]), _c2w([0.5, 0, 0], yaw_deg=180), _c2w([5, 0, 0])])
     pairs = neighbour_pairs(c2w, TriangulationConfig(neighbours=8, max_view_angle_deg=60))
     assert pairs[0] == [1, 3] and pairs[2] == []
+    # far_neighbours adds ranks round(2 x geomspace(1.5, 4, 2)) = 3 and 8 of the nearest-first order.
+    line = np.stack([_c2w([x, 0, 0]) for x in range(12)])
+    pairs = neighbour_pairs(line, TriangulationConfig(neighbours=2, far_neighbours=2))
+    assert pairs[0] == [1, 2, 4, 9] and sorted(pairs[11]) == [2, 7, 9, 10]
 
 
 def test_cell_targets_give_each_point_its_nearest_cell_and_nan_elsewhere():
