@@ -106,7 +106,7 @@ def test_tiny_scene_triangulated_depths_agree_with_the_rendered_depth(tiny_scene
     frames = load_capture(tiny_scene).split("train")
     loaded = [load_frame_image(f, None) for f in frames]
     # triangulate_frames matches a pair once for both frames: that needs pair_depths symmetric in them.
-    kps = detect([im for im, _ in loaded[:2]], TriangulationConfig().keypoints)
+    kps = detect([im for im, _ in loaded[:2]], TriangulationConfig())
     Ks, c2ws = [k for _, k in loaded[:2]], np.stack([f.c2w_44 for f in frames[:2]])
     ab, ba = pair_depths(0, 1, kps, Ks, c2ws, TriangulationConfig()), pair_depths(1, 0, kps, Ks, c2ws, TriangulationConfig())
     assert len(ab[0]) > 20

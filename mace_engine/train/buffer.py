@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from export.conventions import invert_rigid
+from export.conventions import invert_rigid, project_points
 from mace_engine.data import Frame
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder, cell_centers
@@ -89,9 +89,10 @@ def cell_targets(points_M3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, h:
     centre is nearest, the nearest point winning where several share a cell; NaN where none."""
     out_hw3 = np.full((h, w, 3), np.nan, dtype=np.float32)
     if len(points_M3):
-        cam_M3 = points_M3 @ w2c_44[:3, :3].T + w2c_44[:3, 3]
-        front = cam_M3[:, 2] > 1e-9
-        px_M2 = (cam_M3[front] @ K_33.T)[:, :2] / cam_M3[front, 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):  # z <= 0: dropped just below
+            px_M2, z_M = project_points(K_33, invert_rigid(w2c_44), points_M3)
+        front = z_M > 1e-9
+        px_M2 = px_M2[front]
         cell_M2 = np.round((px_M2 - offset_px) / STRIDE).astype(np.int64)
         inside = (cell_M2[:, 0] >= 0) & (cell_M2[:, 0] < w) & (cell_M2[:, 1] >= 0) & (cell_M2[:, 1] < h)
         dist_M = np.abs(px_M2 - (cell_M2 * STRIDE + offset_px)).sum(axis=1)
