@@ -11,7 +11,7 @@ import torch
 
 from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
 from mace_engine.train.balance import BalanceConfig, Balancer, gumbel_weights
-from mace_engine.train.partition import auto_experts, partition_cameras
+from mace_engine.train.partition import auto_experts, partition_cameras, region_frames
 
 
 def mace(*args, timeout=1800):
@@ -42,6 +42,21 @@ def test_partition_covers_every_frame(tiny_scene):
     np.testing.assert_array_equal(labels, d.argmin(axis=1))  # every camera in its nearest region
     assert auto_experts(np.array([[0, 0, 0], [100.0, 100.0, 0]])) == 4
     assert auto_experts(pos) == 1  # 28 m of one street: one expert is enough
+
+
+def test_region_overlap_adds_only_frames_near_the_border():
+    """Cameras on a line at x = 0..9, region centres at 2 and 7 (border at 4.5): overlap 0 gives the
+    regions; 0.5 adds the frames within 1.5x their own centre's distance of the other centre (x = 4 to the
+    right region: 3 <= 1.5 x 2; x = 5 to the left: 3 <= 1.5 x 2); 3 and 6 stay out (4 > 1.5 x 1)."""
+    pos = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], axis=1)
+    labels = (pos[:, 0] > 4.5).astype(np.int64)
+    centres = np.array([[2.0, 0, 0], [7.0, 0, 0]])
+    left, right = region_frames(pos, labels, centres, 0.0)
+    assert left.tolist() == [0, 1, 2, 3, 4] and right.tolist() == [5, 6, 7, 8, 9]
+    left, right = region_frames(pos, labels, centres, 0.5)
+    assert left.tolist() == [0, 1, 2, 3, 4, 5] and right.tolist() == [4, 5, 6, 7, 8, 9]
+    left, right = region_frames(pos, labels, centres, 100.0)  # a wide margin: all but a frame on a centre
+    assert left.tolist() == [0, 1, 2, 3, 4, 5, 6, 8, 9] and right.tolist() == [0, 1, 3, 4, 5, 6, 7, 8, 9]
 
 
 def test_alf_lb_moves_bias_toward_balance():

@@ -78,7 +78,8 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
                                  "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded")},
             "usage_max_over_min": _usage_ratio(res["frames"], K),
             "routing_accuracy": routing_accuracy(loc, m, capture, res["frames"]) if gate_scored else None,
-            "cluster_sizes": m.stats["cluster_sizes"], "train_routing": m.stats.get("routing")}
+            "cluster_sizes": m.stats["cluster_sizes"], "expert_frames": m.stats.get("expert_frames"),
+            "train_routing": m.stats.get("routing")}
 
 
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,

@@ -19,7 +19,7 @@ def register(sub) -> None:
     h.set_defaults(func=run_head_step)
     c = bsub.add_parser("core", help="one expert with/without the position decoder vs a structure-based baseline")
     c.add_argument("data", type=Path, nargs="+", help="dataset folders")
-    add_mapping_options(c)
+    add_mapping_options(c, decoder=False)
     c.add_argument("--centres", default="50,1", help="decoder centre counts to compare (default 50,1)")
     c.add_argument("--no-structure", action="store_true", help="skip the structure-based baseline")
     c.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the maps in (<dataset>_N<centres>.mace)")

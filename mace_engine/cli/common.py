@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from mace_engine.data import ReadOptions
+from mace_engine.errors import MaceError
 
 
 def add_read_options(p: argparse.ArgumentParser) -> None:
@@ -19,7 +20,7 @@ def read_options(args: argparse.Namespace) -> ReadOptions:
     return ReadOptions(test_every=args.test_every, undistort=not args.no_undistort)
 
 
-def add_mapping_options(p: argparse.ArgumentParser) -> None:
+def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> None:
     """The mapping knobs of ``mace map``, shared with the benches (which pass them to every map they build).
 
     Defaults are ``MapConfig()``'s; ``--short-side`` and ``--feature-noise`` default to None (chosen from the
@@ -51,6 +52,14 @@ def add_mapping_options(p: argparse.ArgumentParser) -> None:
                    help="loss (px) per unit of relative depth error against depths triangulated from the mapping "
                         "photos' keypoints and poses (neighbouring frames, XFeat matches); 0 = none "
                         f"(default {d.train.loss.triangulation:g})")
+    if decoder:  # (`bench core` compares its own list of centre counts)
+        p.add_argument("--decoder-centres", type=int, default=d.decoder_centres,
+                       help="position-decoder centres per expert (k-means of its cameras; at most one per 4 "
+                            f"cameras); 1 = ACE's mean (default {d.decoder_centres})")
+    p.add_argument("--overlap", type=float, default=d.overlap,
+                   help="MACE: an expert also trains on the other regions' mapping frames whose distance to its "
+                        "region's centre is at most (1 + OVERLAP) times the distance to their own; 0 = disjoint "
+                        f"regions (default {d.overlap:g})")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
@@ -72,4 +81,10 @@ def mapping_config(args: argparse.Namespace):
                                                          triangulation=args.triangulation))
     buffer = dataclasses.replace(d.buffer, size=args.buffer, short_side=args.short_side or d.buffer.short_side,
                                  min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
-    return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, seed=args.seed)
+    if args.overlap < 0:
+        raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
+    centres = getattr(args, "decoder_centres", d.decoder_centres)
+    if centres < 1:
+        raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
+    return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, seed=args.seed, overlap=args.overlap,
+                               decoder_centres=centres)

@@ -11,9 +11,6 @@ from mace_engine.errors import MaceError
 from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.mapping import MapConfig, build_map
 
-DEFAULTS = MapConfig()
-
-
 def register(sub) -> None:
     p = sub.add_parser("map", help="build a map (.mace) from a capture's training split",
                        description="Train scene-coordinate expert(s) on a capture's training images and poses.")
@@ -23,8 +20,6 @@ def register(sub) -> None:
                                                   "cameras' footprint (one per 2500 m^2, at most 8)")
     p.add_argument("--no-balance", action="store_true", help="MACE without ALF-LB (router bias stays 0)")
     p.add_argument("--encoder", default="xfeat", help="xfeat (default) or ace:PATH to ACE's encoder weights")
-    p.add_argument("--decoder-centres", type=int, default=DEFAULTS.decoder_centres,
-                   help=f"position-decoder centres (k-means of the cameras; at most one per 4 cameras); 1 = ACE's mean (default {DEFAULTS.decoder_centres})")
     add_mapping_options(p)
     p.add_argument("--no-bf16", action="store_true", help=argparse.SUPPRESS)  # old spelling of --precision fp32
     add_read_options(p)
@@ -36,7 +31,7 @@ def config_from_args(args: argparse.Namespace) -> MapConfig:
         raise MaceError(f"--experts must be a positive integer or auto, got {args.experts!r}")
     experts = 0 if args.experts == "auto" else int(args.experts)
     return dataclasses.replace(mapping_config(args), encoder=args.encoder, experts=experts,
-                               balance=BalanceConfig(enabled=not args.no_balance), decoder_centres=args.decoder_centres)
+                               balance=BalanceConfig(enabled=not args.no_balance))
 
 
 def run(args: argparse.Namespace) -> int:

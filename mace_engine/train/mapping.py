@@ -29,7 +29,7 @@ from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer,
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
                                              rows_per_view, train_gate, view_embeddings)
 from mace_engine.train.joint import JointConfig, train_joint
-from mace_engine.train.partition import auto_experts, partition_cameras
+from mace_engine.train.partition import auto_experts, partition_cameras, region_frames
 from mace_engine.train.trainer import TrainConfig, train_head
 from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
 
@@ -53,6 +53,9 @@ class MapConfig:
     gate: GateTrainConfig = field(default_factory=GateTrainConfig)
     joint: JointConfig = field(default_factory=JointConfig)
     joint_fraction: float = 0.2
+    #: Border margin of the regions (``partition.region_frames``): an expert also trains on the other
+    #: regions' frames within ``1 + overlap`` times their own centre's distance of its centre. 0: disjoint.
+    overlap: float = 0.0
     #: How the cells' depth targets are triangulated (used when ``train.loss.triangulation`` > 0).
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     seed: int = 0
@@ -137,15 +140,17 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed, images=images, points_F=points)
     t_buffer = time.perf_counter() - t0
     K = cfg.experts if cfg.experts > 0 else auto_experts(positions)
-    labels, _ = partition_cameras(positions, K, cfg.seed)
+    labels, centres_K3 = partition_cameras(positions, K, cfg.seed)
+    members = region_frames(positions, labels, centres_K3, cfg.overlap)
     stats = {"buffer_s": t_buffer, "triangulation_s": t_tri, "buffer_cells": len(buf),
              "buffer_mb": buf.memory_bytes() / 1e6,
              "triangulated_points": int(sum(len(p.points_M3) for p in points)) if points is not None else 0,
-             "cluster_sizes": np.bincount(labels, minlength=K).tolist()}
+             "cluster_sizes": np.bincount(labels, minlength=K).tolist(),
+             "expert_frames": [len(m) for m in members]}
     if K == 1:
         heads, gate_info, routed = [_train_expert(encoder, buf, positions, None, cfg, cfg.train.iterations, stats)], None, labels
     else:
-        heads, gate_info, routed = _train_mace(encoder, buf, frames, positions, labels, cfg, stats)
+        heads, gate_info, routed = _train_mace(encoder, buf, frames, positions, labels, members, cfg, stats)
     stats["train_s"] = time.perf_counter() - t0 - t_buffer
     cams = [{"name": f.name, "K": f.K_33.tolist(), "width": f.width, "height": f.height,
              "c2w": f.c2w_44.tolist(), "cluster": int(labels[i]), "expert": int(routed[i])} for i, f in enumerate(frames)]
@@ -177,12 +182,12 @@ def _train_expert(encoder, buf: TrainingBuffer, positions: np.ndarray, frame_ids
     return head
 
 
-def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, labels: np.ndarray, cfg: MapConfig,
-                stats: dict) -> tuple[list[ExpertHead], dict, np.ndarray]:
+def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, labels: np.ndarray,
+                members: list[np.ndarray], cfg: MapConfig, stats: dict) -> tuple[list[ExpertHead], dict, np.ndarray]:
+    """``members``: the frames each expert pretrains on (its region's, plus the border margin's)."""
     K = int(labels.max()) + 1
     per_expert = max(1, round((1 - cfg.joint_fraction) * cfg.train.iterations / K))
-    heads = [_train_expert(encoder, buf, positions, np.nonzero(labels == k)[0], cfg, per_expert, stats, k)
-             for k in range(K)]
+    heads = [_train_expert(encoder, buf, positions, members[k], cfg, per_expert, stats, k) for k in range(K)]
     t = time.perf_counter()
     emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
     rows_F = rows_per_frame(buf, len(frames))

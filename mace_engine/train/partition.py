@@ -20,6 +20,19 @@ def partition_cameras(centers_N3: np.ndarray, k: int, seed: int = 0) -> tuple[np
     return labels, C
 
 
+def region_frames(centers_N3: np.ndarray, labels_N: np.ndarray, centres_K3: np.ndarray,
+                  overlap: float = 0.0) -> list[np.ndarray]:
+    """The frames each expert trains on: its region's, plus (``overlap`` > 0) the other regions' frames
+    near its border, those whose distance to its centre is at most ``1 + overlap`` times the distance to
+    their own region's centre (a margin on the k-means Voronoi border, free of the capture's unit).
+    ``overlap`` 0 gives the regions themselves. Returns sorted frame indices per expert."""
+    d_NK = np.linalg.norm(centers_N3[:, None, :] - centres_K3[None, :, :], axis=2)
+    own_N = d_NK[np.arange(len(labels_N)), labels_N]
+    member_NK = d_NK <= (1.0 + max(0.0, overlap)) * own_N[:, None]
+    member_NK[np.arange(len(labels_N)), labels_N] = True  # a frame always trains its own region's expert
+    return [np.nonzero(member_NK[:, k])[0] for k in range(centres_K3.shape[0])]
+
+
 def auto_experts(centers_N3: np.ndarray) -> int:
     """K from the extent of the two widest axes of the camera positions (a ground footprint)."""
     ext = np.sort(centers_N3.max(axis=0) - centers_N3.min(axis=0))[::-1]
