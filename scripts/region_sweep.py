@@ -5,7 +5,7 @@ usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std
 Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
 train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields),
 ``cameras_per_centre`` (the position decoder's cap, one centre per that many cameras: ``mapping.CAMERAS_PER_CENTRE``),
-``decoder_centres`` (MapConfig's; default 50), ``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
+``decoder_centres`` (MapConfig's; default 50), ``blocks`` (the head's residual blocks; default 1), ``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
 fields of the buffer, e.g. ``{"max_tilt_deg": 10}``), ``depth`` (true: also the median ratio of predicted to
 rendered camera-frame depth per true-depth bin over the frames' cells, as ``scripts/depth_check.py``
 computes it: the expert's depth bias), ``tri`` (TriangulationConfig fields, ``{}`` for its defaults: the
@@ -92,7 +92,8 @@ if "loss" in train_extra:  # {"loss": {"depth_max": 60}} -> LossConfig
     train_extra["loss"] = LossConfig(**train_extra["loss"])
 cfg = MapConfig(width=width, train=TrainConfig(iterations=its, feature_noise=noise, **train_extra),
                 buffer=replace(BufferConfig(), short_side=short),
-                decoder_centres=int(extra.get("decoder_centres", MapConfig().decoder_centres)))
+                decoder_centres=int(extra.get("decoder_centres", MapConfig().decoder_centres)),
+                blocks=int(extra.get("blocks", MapConfig().blocks)))
 if "cameras_per_centre" in extra:
     import mace_engine.train.mapping as mapping
     mapping.CAMERAS_PER_CENTRE = int(extra["cameras_per_centre"])

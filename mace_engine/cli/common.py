@@ -38,6 +38,8 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help=f"working resolution: short image side in pixels (default {d.buffer.short_side}, "
                         "or the photos' own when smaller: upsampling adds no detail)")
     p.add_argument("--width", type=int, default=d.width, help=f"head width (default {d.width})")
+    p.add_argument("--blocks", type=int, default=d.blocks,
+                   help=f"residual blocks of each head after ACE's first one (default {d.blocks}, ACE's)")
     p.add_argument("--feature-noise", type=float, default=None,
                    help="feature noise during training, fraction of each channel's spread (GLACE's diffusion); "
                         "default: 0 under 50 mapping frames, else 1.0 at a short side <= 160 px and 0.3 above")
@@ -83,8 +85,11 @@ def mapping_config(args: argparse.Namespace):
                                  min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
     if args.overlap < 0:
         raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
+    if args.blocks < 0:
+        raise MaceError(f"--blocks must be >= 0, got {args.blocks}")
     centres = getattr(args, "decoder_centres", d.decoder_centres)
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
-    return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, seed=args.seed, overlap=args.overlap,
+    return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
+                               overlap=args.overlap,
                                decoder_centres=centres)
