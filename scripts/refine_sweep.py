@@ -19,7 +19,7 @@ from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.metrics import pose_errors
-from mace_engine.localize.pnp import PnPConfig, _refine_tight, solve_pnp
+from mace_engine.localize.pnp import PnPConfig, _refine_tight, pinhole_camera, solve_pnp
 from mace_engine.model.mapfile import load_map
 from mace_engine.train.buffer import to_tensor
 
@@ -43,10 +43,6 @@ with torch.no_grad():
         queries.append((f.c2w_44, W, H, K_33, pix_M2, pts_M3, solve_pnp(pix_M2, pts_M3, K_33, W, H, PnPConfig(refine_px=0))))
 
 
-def camera(K_33, W, H):
-    return {"model": "PINHOLE", "width": W, "height": H, "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]]}
-
-
 def score(name, refine):
     """``refine(pixels, points, depths under RANSAC's pose, c2w, K, camera) -> c2w``."""
     t, r = [], []
@@ -55,7 +51,7 @@ def score(name, refine):
             t.append(np.inf), r.append(np.inf)
             continue
         _, z_M = project_points(K_33, res.estimate_c2w_44, pts)
-        te, re = pose_errors(c2w_true, refine(pix, pts, z_M, res.estimate_c2w_44, K_33, camera(K_33, W, H)))
+        te, re = pose_errors(c2w_true, refine(pix, pts, z_M, res.estimate_c2w_44, K_33, pinhole_camera(K_33, W, H)))
         t.append(te), r.append(re)
     t, r = np.array(t), np.array(r)
     print(f"{name:34s} loc {100 * np.isfinite(t).mean():5.1f}%  25cm/2deg {100 * np.mean((t <= .25) & (r <= 2)):5.1f}%  "

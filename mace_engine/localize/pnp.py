@@ -53,6 +53,12 @@ class PnPResult:
     estimate_c2w_44: np.ndarray | None = None
 
 
+def pinhole_camera(K_33: np.ndarray, width: int, height: int) -> dict:
+    """poselib's camera dict for K (fx, fy, cx, cy; skew ignored) and the image size in pixels."""
+    return {"model": "PINHOLE", "width": int(width), "height": int(height),
+            "params": [float(K_33[0, 0]), float(K_33[1, 1]), float(K_33[0, 2]), float(K_33[1, 2])]}
+
+
 def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, width: int, height: int,
               cfg: PnPConfig = PnPConfig()) -> PnPResult:
     """``pixels_N2`` in OpenCV's convention (poselib's pinhole is convention-free: u = fx X/Z + cx)."""
@@ -60,8 +66,7 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     ok = np.isfinite(points_N3).all(axis=1)
     if ok.sum() < max(4, cfg.min_inliers):
         return PnPResult(False, None, 0, 0.0, f"only {int(ok.sum())} finite matches")
-    camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
-              "params": [float(K_33[0, 0]), float(K_33[1, 1]), float(K_33[0, 2]), float(K_33[1, 2])]}
+    camera = pinhole_camera(K_33, width, height)
     ransac = {"max_reproj_error": cfg.reproj_px, "max_iterations": cfg.max_iterations,
               "min_iterations": cfg.min_iterations, "success_prob": 0.9999}
     pose, info = poselib.estimate_absolute_pose(pixels_N2[ok].astype(np.float64), points_N3[ok].astype(np.float64),
