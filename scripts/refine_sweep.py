@@ -19,7 +19,7 @@ from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.metrics import pose_errors
-from mace_engine.localize.pnp import PnPConfig, _refine_tight, pinhole_camera, solve_pnp
+from mace_engine.localize.pnp import PnPConfig, refine_tight, pinhole_camera, solve_pnp
 from mace_engine.model.mapfile import load_map
 from mace_engine.train.buffer import to_tensor
 
@@ -61,12 +61,12 @@ def score(name, refine):
 score("no refinement", lambda pix, pts, z, c2w, K, cam: c2w)
 for px in (3, 4, 5, 6, 7):
     score(f"refine {px} px" + (" (the engine's)" if px == 5 else ""),
-          lambda pix, pts, z, c2w, K, cam, px=px: _refine_tight(pix, pts, c2w, K, cam, px, 50))
+          lambda pix, pts, z, c2w, K, cam, px=px: refine_tight(pix, pts, c2w, K, cam, px, 50))
 for lo, hi in ((0, 15), (0, 25), (0, 40), (3, np.inf), (5, np.inf), (8, np.inf)):
     score(f"refine 5 px, cells at {lo}-{hi} m", lambda pix, pts, z, c2w, K, cam, lo=lo, hi=hi:
-          _refine_tight(pix[(z >= lo) & (z <= hi)], pts[(z >= lo) & (z <= hi)], c2w, K, cam, 5.0, 50))
+          refine_tight(pix[(z >= lo) & (z <= hi)], pts[(z >= lo) & (z <= hi)], c2w, K, cam, 5.0, 50))
 score("refine 5 px, then 3 px", lambda pix, pts, z, c2w, K, cam:
-      _refine_tight(pix, pts, _refine_tight(pix, pts, c2w, K, cam, 5.0, 50), K, cam, 3.0, 50))
+      refine_tight(pix, pts, refine_tight(pix, pts, c2w, K, cam, 5.0, 50), K, cam, 3.0, 50))
 z_all = np.concatenate([project_points(q[3], q[6].estimate_c2w_44, q[5])[1] for q in queries if q[6].estimate_c2w_44 is not None])
 bins = [0, 3, 5, 10, 20, 40, np.inf]
 print("cells per predicted depth bin (m):", {f"{a}-{b}": round(float(v), 3) for a, b, v in

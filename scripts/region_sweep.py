@@ -2,7 +2,8 @@
 
 usage: python scripts/region_sweep.py CLUSTER ITERATIONS NOISE WIDTH ['{"min_std": S, "train": {...}, "save": PATH}']
 
-Other keys: ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
+Other keys: ``data`` (a folder of ``scripts/region_render.py``: one region rendered, with the town's k-means
+labels; the buffer keeps the town's cells per frame; default the whole town's render), ``short`` (working short side in px; 480 upsamples the 240 px frames), ``overlap_m`` (also
 train on other regions' frames within that many metres of this region's cameras), ``pnp`` (PnPConfig fields),
 ``cameras_per_centre`` (the position decoder's cap, one centre per that many cameras: ``mapping.CAMERAS_PER_CENTRE``),
 ``decoder_centres`` (MapConfig's; default 50), ``blocks`` (the head's residual blocks; default 1), ``buffer_size`` (cells of the whole town's buffer; default BufferConfig's 2M), ``augment`` (AugmentConfig
@@ -39,13 +40,18 @@ from mace_engine.localize.pnp import PnPConfig
 from mace_engine.localize.metrics import pose_errors
 from mace_engine.data.images import load_frame_image
 logging.basicConfig(level=logging.INFO, format="%(message)s")
-DATA = Path.home() / ".cache/mace/synth/default-seed0-v4"  # mace synth default (spec v4)
+extra = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
+TOWN = Path.home() / ".cache/mace/synth/default-seed0-v4"  # mace synth default (spec v4)
+DATA = Path(extra["data"]).expanduser() if "data" in extra else TOWN
 cap = load_capture(DATA)
 frames = cap.split("train"); queries = cap.split("test")
 pos = cap.camera_centers("train")
-labels, _ = partition_cameras(pos, 4, 0)
+region = json.loads((DATA / "region.json").read_text()) if (DATA / "region.json").is_file() else None
+if region:  # scripts/region_render.py's subset: the whole town's k-means labels, not a split of the subset
+    labels = np.array([region["labels"][f.image_path.stem] for f in frames])
+else:
+    labels, _ = partition_cameras(pos, 4, 0)
 enc = make_encoder("xfeat")
-extra = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
 native = working_short_side(frames, 480)
 # "short": working short side in px; above the frames' own (240) it upsamples them (bilinear)
 short = int(extra.get("short", native))
@@ -57,11 +63,13 @@ def nearest_m(a_N3, b_M3):
 
 
 min_std = float(extra.get("min_std", 0.0))
-cache = Path.home() / ".cache/mace/region_sweep"
+cache = Path.home() / ".cache/mace/region_sweep" / ("" if DATA == TOWN else DATA.name)
 cache.mkdir(parents=True, exist_ok=True)
-size = int(extra.get("buffer_size", BufferConfig().size))
+# On a subset, as many cells per mapping frame as the town's buffer has ("buffer_size" stays the town's)
+town_share = len(frames) / region["town_mapping_frames"] if region else 1.0
+size = round(int(extra.get("buffer_size", BufferConfig().size)) * town_share)
 bufp = cache / ((f"buf_{min_std:g}.pt" if min_std else "buf.pt") if short == native else f"buf_{min_std:g}_{short}.pt")
-if size != BufferConfig().size:
+if size != round(BufferConfig().size * town_share):
     bufp = bufp.with_name(f"{bufp.stem}_{size}.pt")
 aug = extra.get("augment", {})
 if aug:

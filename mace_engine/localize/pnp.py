@@ -79,7 +79,7 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     c2w = invert_rigid(w2c)
     refine_px = tight_refine_px(cfg, width, height)
     if refine_px > 0 and inliers >= cfg.min_inliers:
-        c2w = _refine_tight(pixels_N2[ok], points_N3[ok], c2w, K_33, camera, refine_px, cfg.min_inliers)
+        c2w = refine_tight(pixels_N2[ok], points_N3[ok], c2w, K_33, camera, refine_px, cfg.min_inliers)
     if inliers < cfg.min_inliers or ratio < cfg.min_inlier_ratio:
         return PnPResult(False, None, inliers, ratio, f"{inliers} inliers ({100 * ratio:.0f}% of {n} cells; needs "
                                                       f">= {cfg.min_inliers} and >= {100 * cfg.min_inlier_ratio:.0f}%)",
@@ -87,8 +87,8 @@ def solve_pnp(pixels_N2: np.ndarray, points_N3: np.ndarray, K_33: np.ndarray, wi
     return PnPResult(True, c2w, inliers, ratio, estimate_c2w_44=c2w)
 
 
-def _refine_tight(pixels_M2: np.ndarray, points_M3: np.ndarray, c2w_44: np.ndarray, K_33: np.ndarray, camera: dict,
-                  px: float, min_matches: int) -> np.ndarray:
+def refine_tight(pixels_M2: np.ndarray, points_M3: np.ndarray, c2w_44: np.ndarray, K_33: np.ndarray, camera: dict,
+                 px: float, min_matches: int) -> np.ndarray:
     """``c2w_44`` (camera-to-world) refined on the matches within ``px`` of it (truncated loss at ``px``);
     unchanged when fewer than ``min_matches`` are, or when the refinement returns a non-finite pose."""
     with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera: never near

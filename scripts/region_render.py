@@ -1,0 +1,53 @@
+"""Render one region of the default town: the region proxy's data without the 760-frame render.
+
+usage: python scripts/region_render.py [CLUSTER] [MARGIN_M]    (defaults 0 and 10)
+
+Renders, with the same spec and settings as ``mace synth default`` (seed 0), only region CLUSTER's
+mapping frames (the k-means split of the town's 640 mapping cameras into 4, as ``mace map --experts 4``
+and ``scripts/region_sweep.py`` make it), the other mapping frames within MARGIN_M metres of them (the
+triangulation's neighbours across the border, and the border statistic's other-region cameras), and the
+queries whose nearest mapping camera lies in the region. On a machine where the whole town takes an
+hour to render (5 s a frame) region 0 takes about a third of that.
+
+Writes ``~/.cache/mace/synth/default-seed0-v4-region{C}-m{M}/`` (ACE layout, as ``mace synth``; ``$MACE_CACHE``
+moves it) and ``region.json`` there: CLUSTER, MARGIN_M, the town's mapping-frame count and each rendered
+mapping frame's k-means label in the whole town, which ``scripts/region_sweep.py`` reads when given this
+folder (``'{"data": FOLDER, ...}'``) instead of splitting the subset again.
+"""
+import json
+import logging
+import sys
+
+import numpy as np
+
+from mace_engine.atomic import atomic_dir
+from mace_engine.synth.generate import SynthConfig, _render_command, _run_renderer, default_out, write_ace_text
+from mace_engine.synth.presets import PRESETS
+from mace_engine.synth.spec import build_spec
+from mace_engine.train.partition import partition_cameras
+
+logging.basicConfig(level=logging.INFO, format="%(message)s")
+C = int(sys.argv[1]) if len(sys.argv) > 1 else 0
+margin_m = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
+spec = build_spec(PRESETS["default"], 0)
+# The ACE reader lists frames by file name; the names carry the spec's index, so this is its order.
+train = sorted((f for f in spec["frames"] if f["split"] == "train"), key=lambda f: f["name"])
+test = sorted((f for f in spec["frames"] if f["split"] == "test"), key=lambda f: f["name"])
+pos_N3 = np.array([np.array(f["c2w"])[:3, 3] for f in train])
+labels_N, _ = partition_cameras(pos_N3, 4, 0)
+region_R3 = pos_N3[labels_N == C]
+near_region_N = np.linalg.norm(pos_N3[:, None] - region_R3[None], axis=2).min(axis=1) <= margin_m
+qpos_Q3 = np.array([np.array(f["c2w"])[:3, 3] for f in test])
+q_label_Q = labels_N[np.linalg.norm(qpos_Q3[:, None] - pos_N3[None], axis=2).argmin(axis=1)]
+frames = [f for f, keep in zip(train, near_region_N) if keep] + [f for f, l in zip(test, q_label_Q) if l == C]
+sub = {**spec, "frames": frames}
+out = default_out("default", 0).with_name(f"{default_out('default', 0).name}-region{C}-m{margin_m:g}")
+logging.info("region %d: %d mapping frames (%d of the region), %d queries -> %s", C, int(near_region_N.sum()),
+             int((labels_N == C).sum()), int((q_label_Q == C).sum()), out)
+with atomic_dir(out) as tmp:
+    (tmp / "scene.json").write_text(json.dumps(sub))
+    write_ace_text(sub, tmp)
+    _run_renderer(_render_command(SynthConfig(), tmp / "scene.json", tmp), len(frames), tmp / "render.log")
+    (tmp / "region.json").write_text(json.dumps({
+        "cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
+        "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}))
