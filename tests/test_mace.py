@@ -57,6 +57,10 @@ def test_region_overlap_adds_only_frames_near_the_border():
     assert left.tolist() == [0, 1, 2, 3, 4, 5] and right.tolist() == [4, 5, 6, 7, 8, 9]
     left, right = region_frames(pos, labels, centres, 100.0)  # a wide margin: all but a frame on a centre
     assert left.tolist() == [0, 1, 2, 3, 4, 5, 6, 8, 9] and right.tolist() == [0, 1, 3, 4, 5, 6, 7, 8, 9]
+    stale = labels.copy()
+    stale[5] = 0  # k-means stopped before its labels matched its centres: overlap 0 still gives the labels
+    left, right = region_frames(pos, stale, centres, 0.0)
+    assert left.tolist() == [0, 1, 2, 3, 4, 5] and right.tolist() == [6, 7, 8, 9]
 
 
 def test_alf_lb_moves_bias_toward_balance():

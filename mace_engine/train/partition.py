@@ -26,10 +26,12 @@ def region_frames(centers_N3: np.ndarray, labels_N: np.ndarray, centres_K3: np.n
     near its border, those whose distance to its centre is at most ``1 + overlap`` times the distance to
     their own region's centre (a margin on the k-means Voronoi border, free of the capture's unit).
     ``overlap`` 0 gives the regions themselves. Returns sorted frame indices per expert."""
-    d_NK = np.linalg.norm(centers_N3[:, None, :] - centres_K3[None, :, :], axis=2)
-    own_N = d_NK[np.arange(len(labels_N)), labels_N]
-    member_NK = d_NK <= (1.0 + max(0.0, overlap)) * own_N[:, None]
+    member_NK = np.zeros((len(labels_N), centres_K3.shape[0]), dtype=bool)
     member_NK[np.arange(len(labels_N)), labels_N] = True  # a frame always trains its own region's expert
+    if overlap > 0:  # only then a distance test: k-means may stop before its labels match its last centres
+        d_NK = np.linalg.norm(centers_N3[:, None, :] - centres_K3[None, :, :], axis=2)
+        own_N = d_NK[np.arange(len(labels_N)), labels_N]
+        member_NK |= d_NK <= (1.0 + overlap) * own_N[:, None]
     return [np.nonzero(member_NK[:, k])[0] for k in range(centres_K3.shape[0])]
 
 
