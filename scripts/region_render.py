@@ -21,7 +21,7 @@ import sys
 import numpy as np
 
 from mace_engine.atomic import atomic_dir
-from mace_engine.synth.generate import SynthConfig, _render_command, _run_renderer, default_out, write_ace_text
+from mace_engine.synth.generate import SynthConfig, default_out, render_spec
 from mace_engine.synth.presets import PRESETS
 from mace_engine.synth.spec import build_spec
 from mace_engine.train.partition import partition_cameras
@@ -45,9 +45,7 @@ out = default_out("default", 0).with_name(f"{default_out('default', 0).name}-reg
 logging.info("region %d: %d mapping frames (%d of the region), %d queries -> %s", C, int(near_region_N.sum()),
              int((labels_N == C).sum()), int((q_label_Q == C).sum()), out)
 with atomic_dir(out) as tmp:
-    (tmp / "scene.json").write_text(json.dumps(sub))
-    write_ace_text(sub, tmp)
-    _run_renderer(_render_command(SynthConfig(), tmp / "scene.json", tmp), len(frames), tmp / "render.log")
+    render_spec(sub, tmp, SynthConfig())
     (tmp / "region.json").write_text(json.dumps({
         "cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
         "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}))

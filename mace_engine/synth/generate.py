@@ -110,11 +110,18 @@ def generate(cfg: SynthConfig) -> Path:
         return out
     log.info("rendering scene %s (seed %d, %d frames) into %s", cfg.preset, cfg.seed, len(spec["frames"]), out)
     with atomic_dir(out) as tmp:
-        spec_path = tmp / "scene.json"
-        spec_path.write_text(json.dumps(spec))
-        write_ace_text(spec, tmp)
-        _run_renderer(_render_command(cfg, spec_path, tmp), len(spec["frames"]), tmp / "render.log")
-        for fr in spec["frames"]:
-            if not (tmp / fr["split"] / "rgb" / f"{fr['name']}.png").is_file():
-                raise MaceError(f"the renderer finished without writing {fr['split']}/rgb/{fr['name']}.png")
+        render_spec(spec, tmp, cfg)
     return out
+
+
+def render_spec(spec: dict, folder: Path, cfg: SynthConfig) -> None:
+    """Render every frame of ``spec`` into ``folder`` in the ACE layout, with ``scene.json`` and
+    ``render.log`` beside them; the renderer is ``cfg``'s (``blender`` or ``python``). ``folder`` should be
+    a temporary one (``atomic_dir``): a failed render leaves it half written."""
+    spec_path = folder / "scene.json"
+    spec_path.write_text(json.dumps(spec))
+    write_ace_text(spec, folder)
+    _run_renderer(_render_command(cfg, spec_path, folder), len(spec["frames"]), folder / "render.log")
+    for fr in spec["frames"]:
+        if not (folder / fr["split"] / "rgb" / f"{fr['name']}.png").is_file():
+            raise MaceError(f"the renderer finished without writing {fr['split']}/rgb/{fr['name']}.png")
