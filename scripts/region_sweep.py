@@ -10,7 +10,9 @@ train on other regions' frames within that many metres of this region's cameras)
 fields of the buffer, e.g. ``{"max_tilt_deg": 10}``), ``depth`` (true: also the median ratio of predicted to
 rendered camera-frame depth per true-depth bin over the frames' cells, as ``scripts/depth_check.py``
 computes it: the expert's depth bias), ``tri`` (TriangulationConfig fields, ``{}`` for its defaults: the
-buffer's cells get triangulated depth targets; weigh them with ``{"train": {"loss": {"triangulation": W}}}``).
+buffer's cells get triangulated depth targets; weigh them with ``{"train": {"loss": {"triangulation": W}}}``),
+``dense`` (with ``tri``: targets for the cells without a keypoint's too, ``{"kind": "epipolar"}`` or ``{"kind":
+"spread", "radius_px": 8}``, as ``scripts/dense_target_check.py`` makes them).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
 {"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
@@ -80,6 +82,9 @@ if tri is not None:  # keyed on every field, so a changed default does not reuse
     from mace_engine.train.triangulate import TriangulationConfig
     tri_key = "_".join(f"{k}{v:g}" for k, v in sorted(asdict(TriangulationConfig(**tri)).items()))
     bufp = bufp.with_name(f"{bufp.stem}_tri_{tri_key}.pt")
+dense = extra.get("dense")  # more targets for the cells without a keypoint's (scripts/dense_target_check.py)
+if dense:
+    bufp = bufp.with_name(bufp.stem + "_dense_" + "_".join(f"{k}{v}" for k, v in sorted(dense.items())) + ".pt")
 if bufp.exists():
     buf = TrainingBuffer(**torch.load(bufp, weights_only=True))
 else:
@@ -90,6 +95,10 @@ else:
         ims = load_images(frames, short)
         points = triangulate_frames([i for i, _, _ in ims], [K for _, K, _ in ims], np.stack([f.c2w_44 for f in frames]),
                                     TriangulationConfig(**tri))
+        if dense:
+            from dense_target_check import extra_targets
+            points = extra_targets(dense, [i for i, _, _ in ims], [K for _, K, _ in ims],
+                                   np.stack([f.c2w_44 for f in frames]), points)
     buf = build_buffer(enc, frames, replace(BufferConfig(), short_side=short, min_cell_std=min_std, size=size,
                                             augment=replace(AugmentConfig(), **aug)), seed=0, images=ims,
                        points_F=points)

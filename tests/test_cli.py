@@ -75,10 +75,11 @@ def test_bench_mapping_options_reach_every_map(bench):
     parser = build_parser()
     knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
              "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3", "--depth-prior", "0",
-             "--overlap", "0.5", "--blocks", "2"]
+             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8"]
     if bench == "localization":  # `bench core` compares its own --centres list
         knobs += ["--decoder-centres", "16"]
     cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
+    assert cfg.triangulation.spread_px == 8.0 and MapConfig().triangulation.spread_px == 0.0
     assert cfg.overlap == 0.5 and cfg.blocks == 2 and cfg.decoder_centres == (16 if bench == "localization" else MapConfig().decoder_centres)
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
     assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5
@@ -87,7 +88,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
     default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))
     assert default == MapConfig() and default.train.bf16 is None  # None: bf16 where native
-    for bad in (["--overlap", "-0.1"], ["--decoder-centres", "0"], ["--blocks", "-1"]):
+    for bad in (["--overlap", "-0.1"], ["--decoder-centres", "0"], ["--blocks", "-1"], ["--spread-targets", "-1"]):
         with pytest.raises(MaceError, match=bad[0]):
             mapping_config(parser.parse_args(["bench", "localization", "DATA", *bad]))
 

@@ -12,7 +12,8 @@ from export.conventions import invert_rigid, project_points
 from mace_engine.train.buffer import cell_targets
 from mace_engine.train.loss import LossConfig, reprojection_loss
 from mace_engine.train.triangulate import (TriangulationConfig, detect, fundamental, mutual_matches, neighbour_pairs,
-                                           pair_depths, sampson_px, triangulate_frames, triangulate_pair)
+                                           pair_depths, sampson_px, spread_to_cells, triangulate_frames,
+                                           triangulate_pair, FramePoints)
 
 K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
 
@@ -29,6 +30,27 @@ def _c2w(centre, yaw_deg=0.0):
 def _scene_points(n=50, seed=0):
     rng = np.random.default_rng(seed)
     return np.stack([rng.uniform(-4, 4, n), rng.uniform(-3, 3, n), rng.uniform(8, 30, n)], axis=1)
+
+
+def test_spread_gives_nearby_cells_the_nearest_keypoints_depth_on_their_own_ray():
+    c2w = _c2w([1.0, -0.5, 2.0], yaw_deg=20)
+    px_M2 = np.array([[40.0, 40.0], [200.0, 120.0]])  # on cells (5, 5) and (25, 15) of the 8-px grid
+    z_M = np.array([6.0, 25.0])
+    from export.conventions import backproject_depth
+    pts = FramePoints(px_M2, backproject_depth(K, c2w, px_M2, z_M))
+    assert spread_to_cells(pts, K, c2w, 240, 320, 0.0) is pts
+    out = spread_to_cells(pts, K, c2w, 240, 320, 8.0)
+    np.testing.assert_array_equal(out.pixels_M2[:2], px_M2)  # the keypoints stay, first
+    new_px, new_X = out.pixels_M2[2:], out.points_M3[2:]
+    # Within 8 px of a keypoint on the grid: its 4 edge neighbours (the diagonal ones are 11.3 px away).
+    assert len(new_px) == 8
+    assert not any((new_px == p).all(axis=1).any() for p in px_M2)  # a keypoint's own cell is not doubled
+    d_N2 = np.linalg.norm(new_px[:, None] - px_M2[None], axis=2)
+    assert (d_N2.min(axis=1) == 8.0).all()
+    proj_N2, z_N = project_points(K, c2w, new_X)
+    np.testing.assert_allclose(proj_N2, new_px, atol=1e-6)  # on the cell's own ray
+    np.testing.assert_allclose(z_N, z_M[d_N2.argmin(axis=1)], atol=1e-9)  # at the nearest keypoint's depth
+    assert len(spread_to_cells(pts, K, c2w, 240, 320, 12.0).pixels_M2) == 2 + 16  # diagonals join at 12 px
 
 
 def test_pair_triangulation_recovers_the_points_and_epipolar_distance_flags_wrong_matches():

@@ -54,6 +54,9 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="loss (px) per unit of relative depth error against depths triangulated from the mapping "
                         "photos' keypoints and poses (neighbouring frames, XFeat matches); 0 = none "
                         f"(default {d.train.loss.triangulation:g})")
+    p.add_argument("--spread-targets", type=float, default=d.triangulation.spread_px, metavar="PX",
+                   help="cells without a triangulated keypoint take the depth of the nearest one within PX pixels "
+                        f"(0 = off; default {d.triangulation.spread_px:g})")
     if decoder:  # (`bench core` compares its own list of centre counts)
         p.add_argument("--decoder-centres", type=int, default=d.decoder_centres,
                        help="position-decoder centres per expert (k-means of its cameras; at most one per 4 "
@@ -83,6 +86,9 @@ def mapping_config(args: argparse.Namespace):
                                                          triangulation=args.triangulation))
     buffer = dataclasses.replace(d.buffer, size=args.buffer, short_side=args.short_side or d.buffer.short_side,
                                  min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
+    if args.spread_targets < 0:
+        raise MaceError(f"--spread-targets must be >= 0, got {args.spread_targets:g}")
+    triangulation = dataclasses.replace(d.triangulation, spread_px=args.spread_targets)
     if args.overlap < 0:
         raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
     if args.blocks < 0:
@@ -91,5 +97,5 @@ def mapping_config(args: argparse.Namespace):
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
-                               overlap=args.overlap,
+                               overlap=args.overlap, triangulation=triangulation,
                                decoder_centres=centres)

@@ -40,6 +40,10 @@ class TriangulationConfig:
     max_reproj_px: float = 1.5     # of the triangulated point in both views
     min_pairs: int = 3             # neighbour pairs whose depths agree
     agree: float = 0.05            # relative depth spread counted as agreement
+    #: > 0: a cell without a keypoint point takes the depth of the nearest one within this many pixels
+    #: (``spread_to_cells``). Off by default: one region's proxy only, not a full map (README, "Where the
+    #: depth bias lives").
+    spread_px: float = 0.0
 
 
 @dataclass
@@ -186,6 +190,32 @@ def _agreed_points(i: int, kps, Ks, c2ws, depths: list[list[float]], cfg: Triang
     return FramePoints(px, backproject_depth(Ks[i], c2ws[i], px, np.asarray(zs)))
 
 
+def spread_to_cells(points: FramePoints, K_33: np.ndarray, c2w_44: np.ndarray, height_px: int, width_px: int,
+                    radius_px: float) -> FramePoints:
+    """``points`` plus one point per cell of the 8-px grid (cell (i, j) at pixel (8j, 8i), XFeat's) that
+    holds none of them but lies within ``radius_px`` of one: on the cell's ray at the nearest one's
+    camera-frame depth.
+
+    Why: an expert meets the depth targets it has and carries nothing of them over to the cells beside them
+    (README, "Where the depth bias lives"); the nearest keypoint's depth is wrong across depth edges (38 % of
+    such cells over 10 % at 8 px on the default town), and the loss's L1 fits the targets' median, not their tail."""
+    if radius_px <= 0 or len(points.pixels_M2) == 0:
+        return points
+    h, w = -(-height_px // 8), -(-width_px // 8)
+    v, u = np.mgrid[0:h, 0:w]
+    cells_N2 = np.stack([u.ravel(), v.ravel()], axis=1) * 8.0
+    taken = np.zeros(h * w, dtype=bool)
+    c = np.clip(np.round(points.pixels_M2 / 8).astype(int), 0, [w - 1, h - 1])
+    taken[c[:, 1] * w + c[:, 0]] = True
+    d_NM = np.linalg.norm(cells_N2[:, None] - points.pixels_M2[None], axis=2)
+    near_N = d_NM.argmin(axis=1)
+    keep = ~taken & (d_NM[np.arange(len(near_N)), near_N] <= radius_px)
+    _, z_M = project_points(K_33, c2w_44, points.points_M3)
+    px = cells_N2[keep]
+    return FramePoints(np.concatenate([points.pixels_M2, px]),
+                       np.concatenate([points.points_M3, backproject_depth(K_33, c2w_44, px, z_M[near_N[keep]])]))
+
+
 def triangulate_frames(images_HW3: list[np.ndarray], Ks_F33: list[np.ndarray], c2ws_F44: np.ndarray,
                        cfg: TriangulationConfig = TriangulationConfig()) -> list[FramePoints]:
     """Triangulated keypoints of every frame (images at the working resolution, ``Ks`` for them,
@@ -210,8 +240,11 @@ def triangulate_frames(images_HW3: list[np.ndarray], Ks_F33: list[np.ndarray], c
                 idx_P, z_P = (res[0], res[2]) if i == key[0] else (res[1], res[3])
                 for k, z in zip(idx_P.tolist(), z_P.tolist()):
                     depths[k].append(z)
-            out.append(_agreed_points(i, kps, Ks_F33, c2ws_F44, depths, cfg))
+            pts = _agreed_points(i, kps, Ks_F33, c2ws_F44, depths, cfg)
+            out.append(spread_to_cells(pts, Ks_F33[i], c2ws_F44[i], *images_HW3[i].shape[:2], cfg.spread_px))
             bar.update_to(i + 1)
     n = np.array([len(p.pixels_M2) for p in out])
-    log.info("triangulated %d keypoints over %d frames (median %d per frame)", n.sum(), len(n), int(np.median(n)))
+    log.info("triangulated %d %s over %d frames (median %d per frame)", n.sum(),
+             "points (keypoints and the cells they spread to)" if cfg.spread_px > 0 else "keypoints", len(n),
+             int(np.median(n)))
     return out
