@@ -1,5 +1,6 @@
 """Denser depth targets than the keypoints' triangulation: two candidates, checked against a synthetic
-scene's rendered depth before any training (a study; neither is in the engine).
+scene's rendered depth before any training (a study; spread within R px is also the engine's
+``TriangulationConfig.spread_px``, the same targets up to ties of equally near keypoints).
 
 usage: python scripts/dense_target_check.py DATA [EVERY] ['{"min_cosine": 0.85, ...}']
 
@@ -31,14 +32,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from export.conventions import project_points
+from export.conventions import backproject_depth, project_points
 from mace_engine.data import load_capture
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders.base import STRIDE, cell_centers
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.progress import Progress
 from mace_engine.train.mapping import working_short_side
-from mace_engine.train.triangulate import TriangulationConfig, neighbour_pairs, triangulate_frames
+from mace_engine.train.triangulate import (FramePoints, TriangulationConfig, keypoint_cells, neighbour_pairs,
+                                           triangulate_frames)
 
 from depth_check import DEPTH_BINS_M  # scripts/ is on sys.path when this script runs
 
@@ -164,9 +166,6 @@ def extra_targets(kind: dict, images, Ks, c2ws, kp, cfg: EpipolarConfig = Epipol
     """Per frame, ``kp``'s FramePoints plus world points for the cells without a keypoint target:
     ``{"kind": "epipolar"}`` or ``{"kind": "spread", "radius_px": R}`` (``scripts/region_sweep.py``'s
     ``dense`` key trains on them)."""
-    from mace_engine.train.triangulate import FramePoints
-    from export.conventions import backproject_depth
-
     pairs = neighbour_pairs(c2ws, TriangulationConfig()) if kind["kind"] == "epipolar" else None
     desc = dense_descriptors(images) if pairs is not None else None
     out = []
@@ -178,9 +177,7 @@ def extra_targets(kind: dict, images, Ks, c2ws, kp, cfg: EpipolarConfig = Epipol
             z_N = epipolar_depths(a, desc, Ks, c2ws, pairs, z_kp, cfg)
         else:
             z_N = spread_depths(cells_N2, kp[a].pixels_M2, z_kp, float(kind["radius_px"]), kind.get("agree"))
-        if len(z_kp):
-            c = np.clip(np.round(kp[a].pixels_M2 / STRIDE).astype(int), 0, [w - 1, h - 1])
-            z_N[c[:, 1] * w + c[:, 0]] = np.nan  # the keypoint's own target stays
+        z_N[keypoint_cells(kp[a].pixels_M2, h, w)] = np.nan  # the keypoint's own target stays
         keep = np.isfinite(z_N)
         px = cells_N2[keep]
         out.append(FramePoints(np.concatenate([kp[a].pixels_M2, px]),
@@ -222,11 +219,7 @@ def main() -> None:
         tex_N = textured_cells(images[a], 0.0, 4.0).numpy()[:h, :w].reshape(-1)
         cells_N2 = cell_centers(h, w, 0.0).reshape(-1, 2).numpy().astype(np.float64)
         _, z_kp = project_points(Ks[a], c2ws[a], kp[a].points_M3) if len(kp[a].points_M3) else (None, np.zeros(0))
-        taken = np.zeros(h * w, dtype=bool)
-        if len(z_kp):
-            c = np.clip(np.round(kp[a].pixels_M2 / STRIDE).astype(int), 0, [w - 1, h - 1])
-            taken[c[:, 1] * w + c[:, 0]] = True
-        sel = tex_N & ~taken
+        sel = tex_N & ~keypoint_cells(kp[a].pixels_M2, h, w)
         depth_HW = np.load(data / "train" / "depth" / (Path(frames[a].name).stem + ".npy"))
         u = np.clip(cells_N2[sel, 0].astype(int), 0, depth_HW.shape[1] - 1)
         v = np.clip(cells_N2[sel, 1].astype(int), 0, depth_HW.shape[0] - 1)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from export.conventions import backproject_depth, invert_rigid, project_points
+from mace_engine.encoders.base import STRIDE, cell_centers
 from mace_engine.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -190,6 +191,15 @@ def _agreed_points(i: int, kps, Ks, c2ws, depths: list[list[float]], cfg: Triang
     return FramePoints(px, backproject_depth(Ks[i], c2ws[i], px, np.asarray(zs)))
 
 
+def keypoint_cells(pixels_M2: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``(h * w,)`` bool: the cells of the 8-px grid (cell (i, j) at pixel (8j, 8i), XFeat's) nearest to
+    one of the pixels."""
+    taken = np.zeros(h * w, dtype=bool)
+    c = np.clip(np.round(np.asarray(pixels_M2) / STRIDE).astype(int), 0, [w - 1, h - 1]).reshape(-1, 2)
+    taken[c[:, 1] * w + c[:, 0]] = True
+    return taken
+
+
 def spread_to_cells(points: FramePoints, K_33: np.ndarray, c2w_44: np.ndarray, height_px: int, width_px: int,
                     radius_px: float) -> FramePoints:
     """``points`` plus one point per cell of the 8-px grid (cell (i, j) at pixel (8j, 8i), XFeat's) that
@@ -201,12 +211,9 @@ def spread_to_cells(points: FramePoints, K_33: np.ndarray, c2w_44: np.ndarray, h
     such cells over 10 % at 8 px on the default town), and the loss's L1 fits the targets' median, not their tail."""
     if radius_px <= 0 or len(points.pixels_M2) == 0:
         return points
-    h, w = -(-height_px // 8), -(-width_px // 8)
-    v, u = np.mgrid[0:h, 0:w]
-    cells_N2 = np.stack([u.ravel(), v.ravel()], axis=1) * 8.0
-    taken = np.zeros(h * w, dtype=bool)
-    c = np.clip(np.round(points.pixels_M2 / 8).astype(int), 0, [w - 1, h - 1])
-    taken[c[:, 1] * w + c[:, 0]] = True
+    h, w = -(-height_px // STRIDE), -(-width_px // STRIDE)
+    cells_N2 = cell_centers(h, w, 0.0).reshape(-1, 2).numpy().astype(np.float64)
+    taken = keypoint_cells(points.pixels_M2, h, w)
     d_NM = np.linalg.norm(cells_N2[:, None] - points.pixels_M2[None], axis=2)
     near_N = d_NM.argmin(axis=1)
     keep = ~taken & (d_NM[np.arange(len(near_N)), near_N] <= radius_px)
