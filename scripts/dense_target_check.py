@@ -42,7 +42,7 @@ from mace_engine.train.mapping import working_short_side
 from mace_engine.train.triangulate import (FramePoints, TriangulationConfig, keypoint_cells, neighbour_pairs,
                                            triangulate_frames)
 
-from depth_check import DEPTH_BINS_M  # scripts/ is on sys.path when this script runs
+from depth_check import depth_bins  # scripts/ is on sys.path when this script runs
 
 
 
@@ -191,8 +191,7 @@ def report(name: str, z_pred: np.ndarray, z_true: np.ndarray, n_cells: int) -> N
     ok = np.isfinite(z_pred) & (z_true > 0)
     r, z = z_pred[ok] / z_true[ok], z_true[ok]
     e = np.abs(r - 1)
-    bins = {f"{lo}-{hi:g}": round(float(np.median(r[(z >= lo) & (z < hi)])), 3)
-            for lo, hi in DEPTH_BINS_M if ((z >= lo) & (z < hi)).any()}
+    bins = {label: round(float(np.median(r[s])), 3) for label, s in depth_bins(z)}
     print(f"{name}: +{100 * ok.sum() / n_cells:.1f} % of the textured cells without a keypoint target; "
           f"error median {100 * np.median(e):.1f} %, 90th pct {100 * np.percentile(e, 90):.0f} %, "
           f"over 10 % {100 * np.mean(e > 0.1):.0f} %; ratio per true-depth bin {bins}" if ok.any() else f"{name}: none")

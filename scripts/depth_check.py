@@ -33,6 +33,15 @@ from mace_engine.model.mapfile import load_map
 DEPTH_BINS_M = ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf))
 
 
+def depth_bins(z_M: np.ndarray):
+    """``(label, mask (M,) bool)`` for each of DEPTH_BINS_M (true camera-frame depth, m) that holds a value
+    of ``z_M``; the label reads ``"5-10"``, ``"40-inf"``."""
+    for lo, hi in DEPTH_BINS_M:
+        s = (z_M >= lo) & (z_M < hi)
+        if s.any():
+            yield f"{lo}-{hi:g}", s
+
+
 def cell_points(loc: Localizer, frame, data: Path, split: str):
     """(working image ``(H, W, 3)``, K, pixels ``(M, 2)``, true world points ``(M, 3)``, the routed expert's
     world points ``(M, 3)``) over the frame's textured cells with a rendered depth (z > 0)."""
@@ -69,12 +78,10 @@ def report(name: str, z, err, reproj, ratio) -> None:
     print(f"{name}: {len(z)} cells; 3D error median {np.median(err):.2f} m; "
           f"reprojection median {np.median(reproj):.1f} px (< 5 px: {100 * np.mean(reproj < 5):.0f} %); "
           f"depth ratio median {np.median(ratio):.2f}")
-    for lo, hi in DEPTH_BINS_M:
-        s = (z >= lo) & (z < hi)
-        if s.any():
-            print(f"  true depth {lo}-{hi} m: {100 * s.mean():.0f} % of cells, 3D error {np.median(err[s]):.2f} m, "
-                  f"reprojection {np.median(reproj[s]):.1f} px, depth ratio {np.median(ratio[s]):.2f} "
-                  f"(|ratio - 1| median {np.median(np.abs(ratio[s] - 1)):.2f})")
+    for label, s in depth_bins(z):
+        print(f"  true depth {label} m: {100 * s.mean():.0f} % of cells, 3D error {np.median(err[s]):.2f} m, "
+              f"reprojection {np.median(reproj[s]):.1f} px, depth ratio {np.median(ratio[s]):.2f} "
+              f"(|ratio - 1| median {np.median(np.abs(ratio[s] - 1)):.2f})")
 
 
 def keypoint_pixels(frames, short_side: int) -> list[np.ndarray]:

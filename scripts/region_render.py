@@ -1,22 +1,25 @@
 """Render one region of the default town: the region proxy's data without the 760-frame render.
 
-usage: python scripts/region_render.py [CLUSTER] [MARGIN_M]    (defaults 0 and 10)
+usage: python scripts/region_render.py [CLUSTER] [MARGIN_M] [WIDTH_PX]    (defaults 0, 10 and the preset's 320)
 
 Renders, with the same spec and settings as ``mace synth default`` (seed 0), only region CLUSTER's
 mapping frames (the k-means split of the town's 640 mapping cameras into 4, as ``mace map --experts 4``
 and ``scripts/region_sweep.py`` make it), the other mapping frames within MARGIN_M metres of them (the
 triangulation's neighbours across the border, and the border statistic's other-region cameras), and the
 queries whose nearest mapping camera lies in the region. On a machine where the whole town takes an
-hour to render (5 s a frame) region 0 takes about a third of that.
+hour to render (5 s a frame) region 0 takes about a third of that. WIDTH_PX renders the same frames (same
+poses, same town) at another resolution, the preset's aspect and samples per pixel kept, the intrinsics
+scaled: the resolution lever of the issue ("scale the budget, resolution and design") without a town render.
 
-Writes ``~/.cache/mace/synth/default-seed0-v4-region{C}-m{M}/`` (ACE layout, as ``mace synth``; ``$MACE_CACHE``
-moves it) and ``region.json`` there: CLUSTER, MARGIN_M, the town's mapping-frame count and each rendered
+Writes ``~/.cache/mace/synth/default-seed0-v4-region{C}-m{M}/`` (``...-m{M}-w{WIDTH_PX}`` at another width;
+ACE layout, as ``mace synth``; ``$MACE_CACHE`` moves it) and ``region.json`` there: CLUSTER, MARGIN_M, the town's mapping-frame count and each rendered
 mapping frame's k-means label in the whole town, which ``scripts/region_sweep.py`` reads when given this
 folder (``'{"data": FOLDER, ...}'``) instead of splitting the subset again.
 """
 import json
 import logging
 import sys
+from dataclasses import replace
 
 import numpy as np
 
@@ -29,7 +32,11 @@ from mace_engine.train.partition import partition_cameras
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 C = int(sys.argv[1]) if len(sys.argv) > 1 else 0
 margin_m = float(sys.argv[2]) if len(sys.argv) > 2 else 10.0
-spec = build_spec(PRESETS["default"], 0)
+preset = PRESETS["default"]
+width_px = int(sys.argv[3]) if len(sys.argv) > 3 else preset.width
+# The spec's random stream draws geometry only, so another size gives the same town and poses.
+preset = replace(preset, width=width_px, height=round(width_px * preset.height / preset.width))
+spec = build_spec(preset, 0)
 # The ACE reader lists frames by file name; the names carry the spec's index, so this is its order.
 train = sorted((f for f in spec["frames"] if f["split"] == "train"), key=lambda f: f["name"])
 test = sorted((f for f in spec["frames"] if f["split"] == "test"), key=lambda f: f["name"])
@@ -41,9 +48,11 @@ qpos_Q3 = np.array([np.array(f["c2w"])[:3, 3] for f in test])
 q_label_Q = labels_N[np.linalg.norm(qpos_Q3[:, None] - pos_N3[None], axis=2).argmin(axis=1)]
 frames = [f for f, keep in zip(train, near_region_N) if keep] + [f for f, l in zip(test, q_label_Q) if l == C]
 sub = {**spec, "frames": frames}
-out = default_out("default", 0).with_name(f"{default_out('default', 0).name}-region{C}-m{margin_m:g}")
-logging.info("region %d: %d mapping frames (%d of the region), %d queries -> %s", C, int(near_region_N.sum()),
-             int((labels_N == C).sum()), int((q_label_Q == C).sum()), out)
+size_tag = "" if width_px == PRESETS["default"].width else f"-w{width_px}"
+out = default_out("default", 0).with_name(f"{default_out('default', 0).name}-region{C}-m{margin_m:g}{size_tag}")
+logging.info("region %d: %d mapping frames (%d of the region), %d queries at %dx%d -> %s", C,
+             int(near_region_N.sum()), int((labels_N == C).sum()), int((q_label_Q == C).sum()), preset.width,
+             preset.height, out)
 with atomic_dir(out) as tmp:
     render_spec(sub, tmp, SynthConfig())
     (tmp / "region.json").write_text(json.dumps({

@@ -131,10 +131,9 @@ qpos = np.array([q.c2w_44[:3, 3] for q in queries])
 near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]
 def depth_ratios(fs, split):
     """Median predicted / true camera-frame depth per true-depth bin (m) over the frames' cells."""
-    from depth_check import DEPTH_BINS_M, frame_cells  # scripts/ is on sys.path when this script runs
+    from depth_check import depth_bins, frame_cells  # scripts/ is on sys.path when this script runs
     z, _, _, ratio = (np.concatenate(p) for p in zip(*[frame_cells(loc, f, DATA, split) for f in fs]))
-    return {f"{lo}-{hi}": round(float(np.median(ratio[(z >= lo) & (z < hi)])), 3)
-            for lo, hi in DEPTH_BINS_M if ((z >= lo) & (z < hi)).any()}
+    return {label: round(float(np.median(ratio[s])), 3) for label, s in depth_bins(z)}
 
 
 def run(fs, split, split_border=False):

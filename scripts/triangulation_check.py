@@ -25,7 +25,7 @@ from mace_engine.data.images import load_frame_image
 from mace_engine.train.mapping import working_short_side
 from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
 
-from depth_check import DEPTH_BINS_M  # scripts/ is on sys.path when this script runs
+from depth_check import depth_bins  # scripts/ is on sys.path when this script runs
 
 
 def main() -> None:
@@ -55,11 +55,9 @@ def main() -> None:
     print(f"{cfg}\n{len(frames)} frames in {seconds:.0f} s; per frame: {np.median(n_pts):.0f} points on "
           f"{np.median(n_cells):.0f} cells (median); relative depth error median {100 * np.median(e):.1f} %, "
           f"90th percentile {100 * np.percentile(e, 90):.1f} %, over 10 %: {100 * np.mean(e > 0.1):.1f} % of points")
-    for lo, hi in DEPTH_BINS_M:
-        s = (z >= lo) & (z < hi)
-        if s.any():
-            print(f"  true depth {lo}-{hi} m: {100 * s.mean():.0f} % of points, ratio median {np.median(r[s]):.3f}, "
-                  f"error median {100 * np.median(e[s]):.1f} %")
+    for label, s in depth_bins(z):
+        print(f"  true depth {label} m: {100 * s.mean():.0f} % of points, ratio median {np.median(r[s]):.3f}, "
+              f"error median {100 * np.median(e[s]):.1f} %")
 
 
 if __name__ == "__main__":
