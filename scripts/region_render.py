@@ -27,7 +27,7 @@ from mace_engine.atomic import atomic_dir
 from mace_engine.synth.generate import SynthConfig, default_out, render_spec
 from mace_engine.synth.presets import PRESETS
 from mace_engine.synth.spec import build_spec
-from mace_engine.train.partition import partition_cameras
+from mace_engine.train.partition import nearest_camera, partition_cameras
 
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 C = int(sys.argv[1]) if len(sys.argv) > 1 else 0
@@ -42,14 +42,14 @@ train = sorted((f for f in spec["frames"] if f["split"] == "train"), key=lambda 
 test = sorted((f for f in spec["frames"] if f["split"] == "test"), key=lambda f: f["name"])
 pos_N3 = np.array([np.array(f["c2w"])[:3, 3] for f in train])
 labels_N, _ = partition_cameras(pos_N3, 4, 0)
-region_R3 = pos_N3[labels_N == C]
-near_region_N = np.linalg.norm(pos_N3[:, None] - region_R3[None], axis=2).min(axis=1) <= margin_m
+near_region_N = nearest_camera(pos_N3[labels_N == C], pos_N3)[1] <= margin_m
 qpos_Q3 = np.array([np.array(f["c2w"])[:3, 3] for f in test])
-q_label_Q = labels_N[np.linalg.norm(qpos_Q3[:, None] - pos_N3[None], axis=2).argmin(axis=1)]
+q_label_Q = labels_N[nearest_camera(pos_N3, qpos_Q3)[0]]
 frames = [f for f, keep in zip(train, near_region_N) if keep] + [f for f, l in zip(test, q_label_Q) if l == C]
 sub = {**spec, "frames": frames}
 size_tag = "" if width_px == PRESETS["default"].width else f"-w{width_px}"
-out = default_out("default", 0).with_name(f"{default_out('default', 0).name}-region{C}-m{margin_m:g}{size_tag}")
+town_out = default_out("default", 0)
+out = town_out.with_name(f"{town_out.name}-region{C}-m{margin_m:g}{size_tag}")
 logging.info("region %d: %d mapping frames (%d of the region), %d queries at %dx%d -> %s", C,
              int(near_region_N.sum()), int((labels_N == C).sum()), int((q_label_Q == C).sum()), preset.width,
              preset.height, out)

@@ -15,7 +15,8 @@ buffer's cells get triangulated depth targets; weigh them with ``{"train": {"los
 "spread", "radius_px": 8}``, as ``scripts/dense_target_check.py`` makes them).
 
 ``train`` overrides TrainConfig fields, its ``loss`` LossConfig fields (``{"train": {"seed": 1, "loss":
-{"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map.
+{"depth_prior": 0}}}``: seed 1, ACE's loss without the depth prior); ``save`` writes the one-expert map;
+``load`` evaluates such a map instead of training one (e.g. under other ``pnp`` settings; ``train_s`` is 0).
 
 K-means the mapping cameras into 4 regions (as ``mace map --experts 4``), trains one expert on region
 CLUSTER's buffer cells, and localizes every 8th of that region's mapping frames and the queries whose
@@ -32,7 +33,7 @@ from mace_engine.data import load_capture
 from mace_engine.encoders import make_encoder
 from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.buffer import BufferConfig, build_buffer, TrainingBuffer
-from mace_engine.train.partition import partition_cameras
+from mace_engine.train.partition import nearest_camera, partition_cameras
 from mace_engine.train.mapping import MapConfig, _train_expert, working_short_side
 from mace_engine.train.trainer import TrainConfig
 from mace_engine.train.loss import LossConfig
@@ -57,11 +58,6 @@ enc = make_encoder("xfeat")
 native = working_short_side(frames, 480)
 # "short": working short side in px; above the frames' own (240) it upsamples them (bilinear)
 short = int(extra.get("short", native))
-
-
-def nearest_m(a_N3, b_M3):
-    """(N,) distance from each of a's points to the nearest of b's."""
-    return np.sqrt(((a_N3[:, None] - b_M3[None]) ** 2).sum(-1)).min(axis=1)
 
 
 min_std = float(extra.get("min_std", 0.0))
@@ -116,19 +112,24 @@ if "cameras_per_centre" in extra:
     mapping.CAMERAS_PER_CENTRE = int(extra["cameras_per_centre"])
 ids = np.nonzero(labels == C)[0]
 if extra.get("overlap_m"):  # also train on other regions' frames within overlap_m of this region's cameras
-    d = nearest_m(pos, pos[ids])
+    d = nearest_camera(pos[ids], pos)[1]
     ids = np.nonzero((labels == C) | (d <= float(extra["overlap_m"])))[0]
     print("overlap", extra["overlap_m"], "m:", len(ids), "frames, region", int((labels == C).sum()))
 t0 = time.perf_counter()
-head = _train_expert(enc, buf, pos, ids, cfg, its, {}, 0)
+if extra.get("load"):  # a map this script saved: evaluate it again (other "pnp"), no training
+    from mace_engine.model.mapfile import load_map
+    m = load_map(Path(extra["load"]).expanduser())
+else:
+    head = _train_expert(enc, buf, pos, ids, cfg, its, {}, 0)
+    m = SceneMap(encoder=enc.info.to_dict(), short_side=short, experts=[head],
+                 config={"map": {"buffer": {"min_cell_std": min_std}}})
 t_train = time.perf_counter() - t0
-m = SceneMap(encoder=enc.info.to_dict(), short_side=short, experts=[head], config={"map": {"buffer": {"min_cell_std": min_std}}})
-if extra.get("save"):  # keep the one-expert map (e.g. for a per-cell error check against rendered depth)
+if extra.get("save") and not extra.get("load"):  # keep the one-expert map (e.g. for a per-cell error check against rendered depth)
     from mace_engine.model.mapfile import save_map
-    save_map(m, Path(extra["save"]))
+    save_map(m, Path(extra["save"]).expanduser())
 loc = Localizer(m, enc, **({"pnp": PnPConfig(**extra["pnp"])} if "pnp" in extra else {}))
 qpos = np.array([q.c2w_44[:3, 3] for q in queries])
-near = labels[np.argmin(((qpos[:, None] - pos[None]) ** 2).sum(-1), axis=1)]
+near = labels[nearest_camera(pos, qpos)[0]]
 def depth_ratios(fs, split):
     """Median predicted / true camera-frame depth per true-depth bin (m) over the frames' cells."""
     from depth_check import depth_bins, frame_cells  # scripts/ is on sys.path when this script runs
@@ -147,7 +148,7 @@ def run(fs, split, split_border=False):
     ok = a[:, 0] > 0
     res = {"depth_ratio": depth_ratios(fs, split)} if extra.get("depth") else {}
     if split_border:  # queries within / beyond 10 m of another region's nearest camera: medians cm
-        d = nearest_m(np.array([f.c2w_44[:3, 3] for f in fs]), pos[labels != C])
+        d = nearest_camera(pos[labels != C], np.array([f.c2w_44[:3, 3] for f in fs]))[1]
         res |= {"border_med_cm": float(np.median(a[d <= 10, 1])) if (d <= 10).any() else None,
                 "inner_med_cm": float(np.median(a[d > 10, 1])) if (d > 10).any() else None,
                 "n_border": int((d <= 10).sum())}

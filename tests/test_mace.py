@@ -11,7 +11,7 @@ import torch
 
 from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
 from mace_engine.train.balance import BalanceConfig, Balancer, gumbel_weights
-from mace_engine.train.partition import auto_experts, partition_cameras, region_frames
+from mace_engine.train.partition import auto_experts, nearest_camera, partition_cameras, region_frames
 
 
 def mace(*args, timeout=1800):
@@ -42,6 +42,14 @@ def test_partition_covers_every_frame(tiny_scene):
     np.testing.assert_array_equal(labels, d.argmin(axis=1))  # every camera in its nearest region
     assert auto_experts(np.array([[0, 0, 0], [100.0, 100.0, 0]])) == 4
     assert auto_experts(pos) == 1  # 28 m of one street: one expert is enough
+
+
+def test_nearest_camera_gives_index_and_distance():
+    """Three cameras on the x axis; a point between two goes to the closer, with its distance in metres."""
+    cams_M3 = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0]])
+    idx_N, dist_N = nearest_camera(cams_M3, np.array([[4.0, 3, 0], [16, 0, 0], [25, 0, 0]]))
+    np.testing.assert_array_equal(idx_N, [0, 2, 2])
+    np.testing.assert_allclose(dist_N, [5.0, 4.0, 5.0])
 
 
 def test_region_overlap_adds_only_frames_near_the_border():

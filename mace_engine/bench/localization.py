@@ -24,6 +24,7 @@ from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.buffer import to_tensor
 from mace_engine.train.mapping import MapConfig, build_map
+from mace_engine.train.partition import nearest_camera
 
 COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
            "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded",
@@ -51,8 +52,9 @@ def routing_accuracy(loc: Localizer, m: SceneMap, capture: Capture, frames_resul
     labels = np.array([c["cluster"] for c in cams])
     ok = 0
     tests = capture.split("test")
-    for f, row in zip(tests, frames_result):
-        want = int(labels[np.argmin(((pos - f.c2w_44[:3, 3]) ** 2).sum(1))])
+    near_Q, _ = nearest_camera(pos, np.array([f.c2w_44[:3, 3] for f in tests]).reshape(-1, 3))
+    for f, row, i in zip(tests, frames_result, near_Q):
+        want = int(labels[i])
         if row["expert"] == want:
             ok += 1
             continue

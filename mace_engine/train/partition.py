@@ -20,6 +20,15 @@ def partition_cameras(centers_N3: np.ndarray, k: int, seed: int = 0) -> tuple[np
     return labels, C
 
 
+def nearest_camera(centers_M3: np.ndarray, points_N3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each point (N, 3), the index (N,) of the nearest camera centre of (M, 3) and its distance (N,),
+    both in the same frame and unit (the capture's). The routing ground truth: a query belongs to the region
+    of its nearest mapping camera. Dense (N, M): fine for the thousands of cameras of a capture."""
+    d_NM = np.linalg.norm(points_N3[:, None, :] - centers_M3[None, :, :], axis=2)
+    idx_N = d_NM.argmin(axis=1)
+    return idx_N, d_NM[np.arange(len(points_N3)), idx_N]
+
+
 def region_frames(centers_N3: np.ndarray, labels_N: np.ndarray, centres_K3: np.ndarray,
                   overlap: float = 0.0) -> list[np.ndarray]:
     """The frames each expert trains on: its region's, plus (``overlap`` > 0) the other regions' frames
