@@ -102,7 +102,11 @@ def centred_intrinsics(f: float, width: int, height: int) -> np.ndarray:
 
 def project_points(K_33: np.ndarray, c2w_44: np.ndarray, points_N3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points -> (pixels_N2 in OpenCV pixel convention, depth_N = camera-frame z)."""
-    w2c_44 = invert_rigid(c2w_44)
+    return project_points_w2c(K_33, invert_rigid(c2w_44), points_N3)
+
+
+def project_points_w2c(K_33: np.ndarray, w2c_44: np.ndarray, points_N3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``project_points`` for a world-to-camera pose (OpenCV axes), where the caller holds that one."""
     cam_N3 = np.asarray(points_N3, dtype=np.float64) @ w2c_44[:3, :3].T + w2c_44[:3, 3]
     uvw_N3 = cam_N3 @ np.asarray(K_33, dtype=np.float64).T
     return uvw_N3[:, :2] / uvw_N3[:, 2:3], cam_N3[:, 2]

@@ -1,8 +1,8 @@
 import numpy as np
 
 from export.conventions import (backproject_depth, c2w_opencv_to_opengl, c2w_opengl_to_opencv, invert_rigid,
-                                matrix_to_quat_wxyz, project_points, project_to_so3, quat_wxyz_to_matrix,
-                                rotation_error)
+                                matrix_to_quat_wxyz, project_points, project_points_w2c, project_to_so3,
+                                quat_wxyz_to_matrix, rotation_error)
 
 
 def random_rotation(rng):
@@ -44,6 +44,8 @@ def test_project_backproject_inverse():
     pix2, z2 = project_points(K, c2w, X)
     assert np.allclose(pix2, pix, atol=1e-8) and np.allclose(z2, z, atol=1e-8)
     assert np.allclose(invert_rigid(invert_rigid(c2w)), c2w)
+    pix3, z3 = project_points_w2c(K, invert_rigid(c2w), X)  # the world-to-camera form, same pixels
+    assert np.allclose(pix3, pix, atol=1e-8) and np.allclose(z3, z, atol=1e-8)
 
 
 def test_rotation_checks():

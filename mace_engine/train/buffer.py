@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from export.conventions import invert_rigid, project_points
+from export.conventions import invert_rigid, project_points_w2c
 from mace_engine.data import Frame
 from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder, cell_centers
@@ -90,7 +90,7 @@ def cell_targets(points_M3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, h:
     out_hw3 = np.full((h, w, 3), np.nan, dtype=np.float32)
     if len(points_M3):
         with np.errstate(divide="ignore", invalid="ignore"):  # z <= 0: dropped just below
-            px_M2, z_M = project_points(K_33, invert_rigid(w2c_44), points_M3)
+            px_M2, z_M = project_points_w2c(K_33, w2c_44, points_M3)
         front = z_M > 1e-9
         px_M2 = px_M2[front]
         cell_M2 = np.round((px_M2 - offset_px) / STRIDE).astype(np.int64)
