@@ -23,8 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from mace_engine.atomic import atomic_dir
-from mace_engine.synth.generate import SynthConfig, default_out, render_spec
+from mace_engine.synth.generate import SynthConfig, default_out, render_resumable
 from mace_engine.synth.presets import PRESETS
 from mace_engine.synth.spec import build_spec
 from mace_engine.train.partition import nearest_camera, partition_cameras
@@ -53,8 +52,7 @@ out = town_out.with_name(f"{town_out.name}-region{C}-m{margin_m:g}{size_tag}")
 logging.info("region %d: %d mapping frames (%d of the region), %d queries at %dx%d -> %s", C,
              int(near_region_N.sum()), int((labels_N == C).sum()), int((q_label_Q == C).sum()), preset.width,
              preset.height, out)
-with atomic_dir(out) as tmp:
-    render_spec(sub, tmp, SynthConfig())
-    (tmp / "region.json").write_text(json.dumps({
-        "cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
-        "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}))
+render_resumable(sub, out, SynthConfig())  # an interrupted run resumes where it stopped
+(out / "region.json").write_text(json.dumps({
+    "cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
+    "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}))

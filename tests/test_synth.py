@@ -95,10 +95,15 @@ def test_camera_conventions_match_blender(tiny_scene):
 
 
 def test_renderer_failure_keeps_previous_output(tmp_path, tiny_scene):
-    """An interrupted or failed render leaves the previous output intact and no temporary folder."""
+    """A failed render leaves the previous output intact and no temporary folder; an unfinished render of
+    another spec beside it is discarded, not resumed."""
     out = tmp_path / "scene"
     out.mkdir()
     (out / "keep.txt").write_text("previous run")
+    stale = tmp_path / ".scene.partial"
+    (stale / "train" / "depth").mkdir(parents=True)
+    (stale / "scene.json").write_text(json.dumps({"another": "spec"}))
+    np.save(stale / "train" / "depth" / "f.npy", np.zeros((2, 2), np.float32))
     with pytest.raises(MaceError, match="renderer"):
         generate(SynthConfig(preset="tiny", out=out, python=sys.executable, blender="/bin/false"))
     assert (out / "keep.txt").read_text() == "previous run"
@@ -112,20 +117,44 @@ def test_cli_synth_reuses_complete_output(tiny_scene):
     assert "already rendered" in t.stderr and f"train    {PRESETS['tiny'].n_map} frames" in t.stdout
 
 
-def test_terminated_render_leaves_no_temporary_folder(tmp_path):
-    """SIGTERM mid-render (a Cancel button, a timeout): no partial output, no temp folder, renderer gone."""
+def test_terminated_render_resumes_where_it_stopped(tmp_path, tiny_scene):
+    """SIGTERM mid-render (a Cancel button, a timeout): no output and no renderer left, the frames rendered
+    so far kept in the hidden partial folder; the same command then renders only the others, and the
+    scene equals an uninterrupted render (``tiny_scene``)."""
     import signal
     import time
 
+    from mace_engine.synth.generate import partial_dir, rendered_frames
+
     out = tmp_path / "scene"
-    p = subprocess.Popen([sys.executable, "-m", "mace_engine", "--progress", "json", "synth", "--preset", "tiny",
-                          "-o", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, "-m", "mace_engine", "--progress", "json", "synth", "--preset", "tiny", "-o", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in p.stdout:  # wait until the renderer is actually rendering frames
         if '"done": 2' in line:
             break
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=60) == 130
     time.sleep(1)
-    assert list(tmp_path.iterdir()) == []
+    assert [q.name for q in tmp_path.iterdir()] == [".scene.partial"] and not out.exists()
     ps = subprocess.run(["pgrep", "-f", f"render_blender.py -- .*{tmp_path.name}"], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
+    kept = {q: q.stat().st_mtime_ns for q in rendered_frames(partial_dir(out))}
+    assert 2 <= len(kept) < PRESETS["tiny"].n_map + PRESETS["tiny"].n_query
+
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    assert r.returncode == 0, r.stderr
+    assert "resuming" in r.stderr and not partial_dir(out).exists()
+    log_lines = (out / "render.log").read_text().splitlines()
+    first = json.loads(next(l for l in log_lines if l.startswith("@@MACE "))[len("@@MACE "):])
+    assert first["done"] == len(kept)  # the renderer started from the kept frames
+    for q, mtime in kept.items():  # ... and left them alone
+        moved = out / q.relative_to(partial_dir(out))
+        assert moved.stat().st_mtime_ns == mtime
+    a, b = load_capture(out), load_capture(tiny_scene)
+    assert [f.name for f in a.frames] == [f.name for f in b.frames]
+    for f, g in list(zip(a.frames, b.frames))[::40]:  # kept and resumed frames alike
+        im_a = np.asarray(Image.open(f.image_path), dtype=np.float32)
+        im_b = np.asarray(Image.open(g.image_path), dtype=np.float32)
+        assert np.abs(im_a - im_b).mean() < 1.0, f.name
+    assert json.loads((out / "checks.json").read_text())["frames"] == json.loads(
+        (tiny_scene / "checks.json").read_text())["frames"]

@@ -19,7 +19,8 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", type=Path, default=None,
                    help=f"output folder (default {default_out('PRESET', 0).parent}/PRESET-seedS-vN)")
     p.add_argument("--blender", default=None, help="render with this Blender executable instead of the bpy module")
-    p.add_argument("--force", action="store_true", help="render again even if the output is complete")
+    p.add_argument("--force", action="store_true",
+                   help="render every frame again, even if the output is complete or an unfinished render could resume")
     p.set_defaults(func=run)
 
 

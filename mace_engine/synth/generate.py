@@ -2,13 +2,16 @@
 
 Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections),
 ``{train,test}/{rgb/*.png, depth/*.npy, poses/*.txt, calibration/*.txt}``. Written atomically: an
-interrupted run leaves the previous ``OUT`` as it was.
+interrupted run leaves the previous ``OUT`` as it was. Resumable: the frames render into ``.OUT.partial``
+beside it, which an interrupted or failed run keeps, and a rerun of the same spec renders only the frames
+it lacks (the default town is an hour of CPU; a lost hour is worth the hidden folder).
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 from collections import deque
@@ -17,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mace_engine.atomic import atomic_dir
+from mace_engine.atomic import replace_dir
 from mace_engine.data.readers.textfiles import write_matrix
 from mace_engine.errors import MaceError
 from mace_engine.progress import Progress
@@ -50,11 +53,21 @@ def default_out(preset: str, seed: int) -> Path:
     return default_cache_dir() / "synth" / f"{preset}-seed{seed}-v{SPEC_VERSION}"
 
 
-def is_complete(out: Path, spec: dict) -> bool:
+def has_spec(folder: Path, spec: dict) -> bool:
+    """``folder`` holds a render (finished or not) of exactly ``spec``."""
     try:
-        return json.loads((out / "scene.json").read_text()) == spec and (out / "checks.json").is_file()
+        return json.loads((folder / "scene.json").read_text()) == spec
     except (OSError, json.JSONDecodeError):
         return False
+
+
+def is_complete(out: Path, spec: dict) -> bool:
+    return has_spec(out, spec) and (out / "checks.json").is_file()
+
+
+def partial_dir(out: Path) -> Path:
+    """Where ``out``'s frames render until all are there (hidden, beside it)."""
+    return out.with_name(f".{out.name}.partial")
 
 
 def _render_command(cfg: SynthConfig, spec_path: Path, out: Path) -> list[str]:
@@ -109,15 +122,42 @@ def generate(cfg: SynthConfig) -> Path:
         log.info("scene %s seed %d already rendered at %s", cfg.preset, cfg.seed, out)
         return out
     log.info("rendering scene %s (seed %d, %d frames) into %s", cfg.preset, cfg.seed, len(spec["frames"]), out)
-    with atomic_dir(out) as tmp:
-        render_spec(spec, tmp, cfg)
+    render_resumable(spec, out, cfg, fresh=cfg.force)
     return out
+
+
+def render_resumable(spec: dict, out: Path, cfg: SynthConfig, fresh: bool = False) -> None:
+    """Render ``spec`` into ``partial_dir(out)``, keeping the frames an earlier interrupted render of the same
+    spec left there (unless ``fresh``: ``--force`` renders every frame again), then move it onto ``out``.
+    ``out`` changes only when every frame is rendered; a failure keeps the partial folder when it holds a
+    rendered frame (removes it when not)."""
+    part = partial_dir(out)
+    if part.exists() and (fresh or not has_spec(part, spec)):
+        log.info("discarding %s: an unfinished render%s", part, "" if fresh else " of another spec")
+        shutil.rmtree(part)
+    elif part.exists():
+        log.info("resuming the unfinished render in %s (%d of %d frames there)", part,
+                 len(rendered_frames(part)), len(spec["frames"]))
+    part.mkdir(parents=True, exist_ok=True)
+    try:
+        render_spec(spec, part, cfg)
+    except BaseException:
+        if not rendered_frames(part):
+            shutil.rmtree(part, ignore_errors=True)
+        raise
+    replace_dir(part, out)
+
+
+def rendered_frames(folder: Path) -> list[Path]:
+    """The frames whose depth is written: the renderer writes it last, atomically, after the PNG."""
+    return sorted(folder.glob("*/depth/*.npy"))
 
 
 def render_spec(spec: dict, folder: Path, cfg: SynthConfig) -> None:
     """Render every frame of ``spec`` into ``folder`` in the ACE layout, with ``scene.json`` and
-    ``render.log`` beside them; the renderer is ``cfg``'s (``blender`` or ``python``). ``folder`` should be
-    a temporary one (``atomic_dir``): a failed render leaves it half written."""
+    ``render.log`` beside them; the renderer is ``cfg``'s (``blender`` or ``python``) and skips the frames
+    ``folder`` already holds. ``folder`` should be a partial one (``render_resumable``): a failed render
+    leaves it half written."""
     spec_path = folder / "scene.json"
     spec_path.write_text(json.dumps(spec))
     write_ace_text(spec, folder)

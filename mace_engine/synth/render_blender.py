@@ -7,6 +7,8 @@ Writes ``OUT_DIR/{train,test}/rgb/NAME.png``, ``.../depth/NAME.npy`` (float32 pl
 0 where a pixel sees the sky) and ``OUT_DIR/checks.json``: for a few frames, points hit by Blender's own
 ray cast through given pixels, and Blender's own projection of them, so the engine can verify its
 camera conventions against Blender's. Progress: one ``@@MACE {"done": i, "total": n}`` line per frame.
+Frames whose depth file OUT_DIR already holds are skipped (a resumed render): the depth is written last,
+through a temporary file and a rename, so its presence means both files are whole.
 """
 import glob
 import json
@@ -288,6 +290,21 @@ def convention_checks(spec, frame, cam_ob, grid=(7, 5)):
     return {"name": frame["name"], "split": frame["split"], "samples": rows}
 
 
+def render_frame(fr, split_dir, depth_node, depth_tmp, spec):
+    """The placed camera's PNG, then its depth (``.npy`` through a temporary file and a rename)."""
+    depth_node.file_name = fr["name"] + "_"
+    bpy.context.scene.render.filepath = os.path.join(split_dir, "rgb", fr["name"] + ".png")
+    bpy.ops.render.render(write_still=True)
+    exr = glob.glob(os.path.join(depth_tmp, fr["name"] + "_*.exr"))
+    if len(exr) != 1:
+        raise RuntimeError(f"depth pass for {fr['name']} not written: {exr}")
+    final = os.path.join(split_dir, "depth", fr["name"] + ".npy")
+    with open(final + ".part", "wb") as f:
+        np.save(f, read_depth(exr[0], spec["width"], spec["height"]))
+    os.replace(final + ".part", final)
+    os.remove(exr[0])
+
+
 def main(argv):
     args = argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
     spec_path, out_dir = args[0], args[1]
@@ -295,30 +312,29 @@ def main(argv):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     depth_tmp = os.path.join(out_dir, "_depth_exr")
     os.makedirs(depth_tmp, exist_ok=True)
+    for stale in glob.glob(os.path.join(depth_tmp, "*.exr")):  # an interrupted render's last frame
+        os.remove(stale)
     t0 = time.time()
     build_scene(spec)
     cam_ob, depth_node = setup_render(spec, depth_tmp)
     checks, frames = [], spec["frames"]
     first_of_split = {}
-    progress(0, len(frames))
-    for i, fr in enumerate(frames):
+    depth_path = lambda fr: os.path.join(out_dir, fr["split"], "depth", fr["name"] + ".npy")
+    done = sum(os.path.isfile(depth_path(fr)) for fr in frames)
+    progress(done, len(frames))
+    for fr in frames:
         split_dir = os.path.join(out_dir, fr["split"])
         os.makedirs(os.path.join(split_dir, "rgb"), exist_ok=True)
         os.makedirs(os.path.join(split_dir, "depth"), exist_ok=True)
         place_camera(cam_ob, fr, spec["width"])
-        depth_node.file_name = fr["name"] + "_"
-        bpy.context.scene.render.filepath = os.path.join(split_dir, "rgb", fr["name"] + ".png")
-        bpy.ops.render.render(write_still=True)
-        exr = glob.glob(os.path.join(depth_tmp, fr["name"] + "_*.exr"))
-        if len(exr) != 1:
-            raise RuntimeError(f"depth pass for {fr['name']} not written: {exr}")
-        np.save(os.path.join(split_dir, "depth", fr["name"] + ".npy"), read_depth(exr[0], spec["width"], spec["height"]))
-        os.remove(exr[0])
+        if not os.path.isfile(depth_path(fr)):
+            render_frame(fr, split_dir, depth_node, depth_tmp, spec)
+            done += 1
+            progress(done, len(frames))
         n_seen = first_of_split.get(fr["split"], 0)
-        if n_seen < 3:
+        if n_seen < 3:  # ray casts only: cheap, so a resumed render recomputes them for skipped frames
             checks.append(convention_checks(spec, fr, cam_ob))
             first_of_split[fr["split"]] = n_seen + 1
-        progress(i + 1, len(frames))
     os.rmdir(depth_tmp)
     with open(os.path.join(out_dir, "checks.json"), "w") as f:
         json.dump({"blender_version": list(bpy.app.version), "render_s": time.time() - t0, "frames": checks}, f)
