@@ -117,10 +117,9 @@ def test_cli_synth_reuses_complete_output(tiny_scene):
     assert "already rendered" in t.stderr and f"train    {PRESETS['tiny'].n_map} frames" in t.stdout
 
 
-def test_terminated_render_resumes_where_it_stopped(tmp_path, tiny_scene):
+def test_terminated_render_keeps_its_frames_and_no_renderer(tmp_path):
     """SIGTERM mid-render (a Cancel button, a timeout): no output and no renderer left, the frames rendered
-    so far kept in the hidden partial folder; the same command then renders only the others, and the
-    scene equals an uninterrupted render (``tiny_scene``)."""
+    so far kept in the hidden partial folder for the same command to resume."""
     import signal
     import time
 
@@ -138,23 +137,44 @@ def test_terminated_render_resumes_where_it_stopped(tmp_path, tiny_scene):
     assert [q.name for q in tmp_path.iterdir()] == [".scene.partial"] and not out.exists()
     ps = subprocess.run(["pgrep", "-f", f"render_blender.py -- .*{tmp_path.name}"], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
-    kept = {q: q.stat().st_mtime_ns for q in rendered_frames(partial_dir(out))}
-    assert 2 <= len(kept) < PRESETS["tiny"].n_map + PRESETS["tiny"].n_query
+    assert 2 <= len(rendered_frames(partial_dir(out))) < PRESETS["tiny"].n_map + PRESETS["tiny"].n_query
 
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
-    assert r.returncode == 0, r.stderr
-    assert "resuming" in r.stderr and not partial_dir(out).exists()
+
+def test_interrupted_render_resumes_where_it_stopped(tmp_path, tiny_scene):
+    """Eight of the tiny scene's frames (a spec of its own, so the test renders 8 frames, not 176),
+    interrupted after two: rendering the same spec again renders only the others, leaves the kept ones
+    alone, and gives the frames of an uninterrupted render (``tiny_scene``)."""
+    import signal
+    import time
+
+    from mace_engine.synth.generate import SynthConfig, is_complete, partial_dir, render_resumable, rendered_frames
+
+    full = build_spec(PRESETS["tiny"], 0)
+    spec = {**full, "frames": full["frames"][::22]}
+    out = tmp_path / "scene"
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    code = ("import json, sys; from pathlib import Path; from mace_engine.synth.generate import SynthConfig, "
+            "render_resumable; render_resumable(json.loads(Path(sys.argv[1]).read_text()), Path(sys.argv[2]), "
+            "SynthConfig())")
+    p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "spec.json"), str(out)])
+    deadline = time.time() + 600
+    while len(rendered_frames(partial_dir(out))) < 2 and p.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)  # KeyboardInterrupt: the engine kills its renderer
+    p.wait(timeout=60)
+    assert not out.exists()
+    kept = {q: q.stat().st_mtime_ns for q in rendered_frames(partial_dir(out))}
+    assert 2 <= len(kept) < len(spec["frames"])
+
+    render_resumable(spec, out, SynthConfig())
+    assert is_complete(out, spec) and not partial_dir(out).exists()
     log_lines = (out / "render.log").read_text().splitlines()
     first = json.loads(next(l for l in log_lines if l.startswith("@@MACE "))[len("@@MACE "):])
     assert first["done"] == len(kept)  # the renderer started from the kept frames
     for q, mtime in kept.items():  # ... and left them alone
-        moved = out / q.relative_to(partial_dir(out))
-        assert moved.stat().st_mtime_ns == mtime
-    a, b = load_capture(out), load_capture(tiny_scene)
-    assert [f.name for f in a.frames] == [f.name for f in b.frames]
-    for f, g in list(zip(a.frames, b.frames))[::40]:  # kept and resumed frames alike
-        im_a = np.asarray(Image.open(f.image_path), dtype=np.float32)
-        im_b = np.asarray(Image.open(g.image_path), dtype=np.float32)
-        assert np.abs(im_a - im_b).mean() < 1.0, f.name
-    assert json.loads((out / "checks.json").read_text())["frames"] == json.loads(
-        (tiny_scene / "checks.json").read_text())["frames"]
+        assert (out / q.relative_to(partial_dir(out))).stat().st_mtime_ns == mtime
+    for fr in spec["frames"]:  # kept and resumed frames alike
+        name = f"{fr['split']}/rgb/{fr['name']}.png"
+        im_a = np.asarray(Image.open(out / name), dtype=np.float32)
+        im_b = np.asarray(Image.open(tiny_scene / name), dtype=np.float32)
+        assert np.abs(im_a - im_b).mean() < 1.0, name
