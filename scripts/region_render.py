@@ -52,7 +52,7 @@ out = town_out.with_name(f"{town_out.name}-region{C}-m{margin_m:g}{size_tag}")
 logging.info("region %d: %d mapping frames (%d of the region), %d queries at %dx%d -> %s", C,
              int(near_region_N.sum()), int((labels_N == C).sum()), int((q_label_Q == C).sum()), preset.width,
              preset.height, out)
-render_resumable(sub, out, SynthConfig())  # an interrupted run resumes where it stopped
-(out / "region.json").write_text(json.dumps({
-    "cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
-    "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}))
+region = {"cluster": C, "margin_m": margin_m, "town_mapping_frames": len(train),
+          "labels": {f["name"]: int(l) for f, l, keep in zip(train, labels_N, near_region_N) if keep}}
+# An interrupted run resumes where it stopped; region.json is moved in with the frames.
+render_resumable(sub, out, SynthConfig(), extra_files={"region.json": json.dumps(region)})

@@ -166,8 +166,9 @@ def test_interrupted_render_resumes_where_it_stopped(tmp_path, tiny_scene):
     kept = {q: q.stat().st_mtime_ns for q in rendered_frames(partial_dir(out))}
     assert 2 <= len(kept) < len(spec["frames"])
 
-    render_resumable(spec, out, SynthConfig())
+    render_resumable(spec, out, SynthConfig(), extra_files={"region.json": '{"cluster": 0}'})
     assert is_complete(out, spec) and not partial_dir(out).exists()
+    assert json.loads((out / "region.json").read_text()) == {"cluster": 0}  # moved in with the frames
     log_lines = (out / "render.log").read_text().splitlines()
     first = json.loads(next(l for l in log_lines if l.startswith("@@MACE "))[len("@@MACE "):])
     assert first["done"] == len(kept)  # the renderer started from the kept frames

@@ -126,11 +126,13 @@ def generate(cfg: SynthConfig) -> Path:
     return out
 
 
-def render_resumable(spec: dict, out: Path, cfg: SynthConfig, fresh: bool = False) -> None:
+def render_resumable(spec: dict, out: Path, cfg: SynthConfig, fresh: bool = False,
+                     extra_files: dict[str, str] | None = None) -> None:
     """Render ``spec`` into ``partial_dir(out)``, keeping the frames an earlier interrupted render of the same
     spec left there (unless ``fresh``: ``--force`` renders every frame again), then move it onto ``out``.
     ``out`` changes only when every frame is rendered; a failure keeps the partial folder when it holds a
-    rendered frame (removes it when not)."""
+    rendered frame (removes it when not). ``extra_files`` (file name -> text) are written into the partial
+    folder before the move, so ``out`` never exists without them."""
     part = partial_dir(out)
     if part.exists() and (fresh or not has_spec(part, spec)):
         log.info("discarding %s: an unfinished render%s", part, "" if fresh else " of another spec")
@@ -145,6 +147,8 @@ def render_resumable(spec: dict, out: Path, cfg: SynthConfig, fresh: bool = Fals
         if not rendered_frames(part):
             shutil.rmtree(part, ignore_errors=True)
         raise
+    for name, text in (extra_files or {}).items():
+        (part / name).write_text(text)
     replace_dir(part, out)
 
 

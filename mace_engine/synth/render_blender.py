@@ -290,18 +290,18 @@ def convention_checks(spec, frame, cam_ob, grid=(7, 5)):
     return {"name": frame["name"], "split": frame["split"], "samples": rows}
 
 
-def render_frame(fr, split_dir, depth_node, depth_tmp, spec):
-    """The placed camera's PNG, then its depth (``.npy`` through a temporary file and a rename)."""
+def render_frame(fr, split_dir, depth_npy, depth_node, depth_tmp, spec):
+    """The placed camera's PNG, then its depth into ``depth_npy`` (through a temporary file and a rename:
+    the depth is written last, so its presence says the frame is whole)."""
     depth_node.file_name = fr["name"] + "_"
     bpy.context.scene.render.filepath = os.path.join(split_dir, "rgb", fr["name"] + ".png")
     bpy.ops.render.render(write_still=True)
     exr = glob.glob(os.path.join(depth_tmp, fr["name"] + "_*.exr"))
     if len(exr) != 1:
         raise RuntimeError(f"depth pass for {fr['name']} not written: {exr}")
-    final = os.path.join(split_dir, "depth", fr["name"] + ".npy")
-    with open(final + ".part", "wb") as f:
+    with open(depth_npy + ".part", "wb") as f:
         np.save(f, read_depth(exr[0], spec["width"], spec["height"]))
-    os.replace(final + ".part", final)
+    os.replace(depth_npy + ".part", depth_npy)
     os.remove(exr[0])
 
 
@@ -328,7 +328,7 @@ def main(argv):
         os.makedirs(os.path.join(split_dir, "depth"), exist_ok=True)
         place_camera(cam_ob, fr, spec["width"])
         if not os.path.isfile(depth_path(fr)):
-            render_frame(fr, split_dir, depth_node, depth_tmp, spec)
+            render_frame(fr, split_dir, depth_path(fr), depth_node, depth_tmp, spec)
             done += 1
             progress(done, len(frames))
         n_seen = first_of_split.get(fr["split"], 0)
