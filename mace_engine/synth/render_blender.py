@@ -327,8 +327,9 @@ def main(argv):
         os.makedirs(os.path.join(split_dir, "rgb"), exist_ok=True)
         os.makedirs(os.path.join(split_dir, "depth"), exist_ok=True)
         place_camera(cam_ob, fr, spec["width"])
-        if not os.path.isfile(depth_path(fr)):
-            render_frame(fr, split_dir, depth_path(fr), depth_node, depth_tmp, spec)
+        depth_npy = depth_path(fr)
+        if not os.path.isfile(depth_npy):
+            render_frame(fr, split_dir, depth_npy, depth_node, depth_tmp, spec)
             done += 1
             progress(done, len(frames))
         n_seen = first_of_split.get(fr["split"], 0)
