@@ -222,7 +222,7 @@ def test_fallback_tries_the_runner_up_only_where_the_routed_expert_fails(k2_map,
             assert (f["experts_run"], f["expert"], f["c2w"]) == (1, g["expert"], g["c2w"])
         else:
             assert f["experts_run"] == 2 and f["inliers"] >= g["inliers"]
-    impossible = ("--min-inliers", "100000")
+    impossible = ("--min-inliers", "100000", "--no-refine")  # (the refinement could localize a rejected pose)
     poker, fb = run("--routing", "all", *impossible), run("--fallback", "1", *impossible)
     assert not any(f["localized"] for f in fb) and all(f["experts_run"] == 2 for f in fb)
     assert [f["inliers"] for f in fb] == [f["inliers"] for f in poker]
@@ -273,7 +273,13 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
-    assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback"}
+    assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "ACE w/o refinement", "MACE w/o refinement",
+                         "Poker w/o refinement"}
+    # the same maps without the keypoint refinement: the experts' poses, the same weights per query
+    for name in ("ACE", "MACE", "Poker"):
+        plain = rows[f"{name} w/o refinement"]
+        assert plain["pct_refined"] == 0.0 and plain["map_mb"] == rows[name]["map_mb"] > rows[name]["landmarks_mb"] > 0
+        assert plain["active_mb"] == rows[name]["active_mb"] and 0.0 <= rows[name]["pct_refined"] <= 100.0
     need = {"method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
             "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min"}
     assert all(need <= r.keys() for r in rows.values())
@@ -289,3 +295,56 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert rows["MACE"]["active_mb"] <= fb["active_mb"] <= rows["Poker"]["active_mb"]
     assert fb["pct_localized"] >= rows["MACE"]["pct_localized"]
     assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_map_keeps_landmarks_and_refinement_moves_a_perturbed_pose_toward_the_truth(k2_map, tiny_scene):
+    """The map holds the mapping photos' triangulated keypoints; from a pose 25 cm / 0.7 deg off the truth,
+    the query's own XFeat keypoints matched to them give a pose nearer the truth (real XFeat, real
+    poselib). The tiny scene's 160x120 photos give ~50 landmarks a frame (the default town ~190), hence 20
+    inliers here instead of the default 50."""
+    from mace_engine.data import load_capture
+    from mace_engine.data.images import load_frame_image
+    from mace_engine.encoders.keypoints import KeypointDetector
+    from mace_engine.localize.metrics import pose_errors
+    from mace_engine.localize.refine import RefineConfig, refine_pose
+    from mace_engine.model.mapfile import load_map
+
+    m = load_map(k2_map)
+    lm = m.landmarks
+    assert lm is not None and len(lm) == m.stats["landmarks"] > 20 * len(m.scene["mapping_cameras"])
+    assert len(lm.centres_F3) == len(m.scene["mapping_cameras"]) and lm.descriptors_LC.shape[1] == 64
+    a = np.radians(0.7)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    det, errs = KeypointDetector(), []
+    for f in load_capture(tiny_scene).split("test"):
+        image, K = load_frame_image(f, m.short_side)
+        prior = f.c2w_44.copy()
+        prior[:3, :3] = prior[:3, :3] @ R
+        prior[:3, 3] += [0.2, 0.1, -0.1]
+        kp, desc = det(image)
+        r = refine_pose(kp, desc.astype(np.float32), K, image.shape[1], image.shape[0], prior, lm,
+                        RefineConfig(min_inliers=20))
+        errs.append(pose_errors(f.c2w_44, r.c2w_44)[0] if r.c2w_44 is not None else np.inf)
+    errs = np.array(errs)
+    assert np.isfinite(errs).mean() >= 0.5, errs
+    assert np.median(errs[np.isfinite(errs)]) < 0.6 * 0.245, errs
+
+
+def test_no_refine_reports_the_experts_pose(k2_map, tiny_scene, tmp_path):
+    """``--no-refine`` is the paper's MACE: no refinement record, and every localized pose is the expert's
+    PnP pose; with refinement each frame records it, and a frame the refinement did not hold keeps
+    exactly that pose."""
+    rows = {}
+    for extra in ((), ("--no-refine",)):
+        out = tmp_path / "r.json"
+        mace("eval", k2_map, tiny_scene, "--split", "test", "--json", out, *extra)
+        rows[extra] = json.loads(out.read_text())["frames"]
+    ref, scr = rows[()], rows[("--no-refine",)]
+    assert all(f["refinement"] is None and f["timings_ms"]["refine"] == 0 for f in scr)
+    assert all(f["refinement"] is not None for f, g in zip(ref, scr) if g["localized"] or g["inliers"] > 0)
+    for f, g in zip(ref, scr):
+        assert (f["expert"], f["inliers"]) == (g["expert"], g["inliers"])
+        if f["refinement"] is not None and not f["refinement"]["refined"]:
+            assert (f["localized"], f["c2w"]) == (g["localized"], g["c2w"])
+        if f["refinement"] is not None and f["refinement"]["refined"]:
+            assert f["localized"] and f["c2w"] != g["c2w"]

@@ -19,6 +19,7 @@ from mace_engine.encoders import make_encoder
 from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.refine import RefineConfig
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
@@ -27,9 +28,10 @@ from mace_engine.train.mapping import MapConfig, build_map
 from mace_engine.train.partition import nearest_camera
 
 COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_median", "median_t_cm", "median_r_deg",
-           "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded",
+           "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "pct_refined", "median_t_cm_unguarded", "median_r_deg_unguarded",
            "usage_max_over_min", "routing_accuracy", "experts_run_mean"]
 
+UNREFINED = ("ACE", "MACE", "Poker")  # rows also run without the keypoint refinement
 FALLBACK = 1  # the "MACE + fallback" row: the gate's runner-up tries what the routed expert does not localize
 
 
@@ -74,7 +76,11 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
     s = res["summary"]
     K = len(m.experts)
     run_mean = float(np.mean([f["experts_run"] for f in res["frames"]]))
+    lm = m.landmarks
     return {"method": label, "experts": K, "map_mb": map_mb, "experts_run_mean": run_mean,
+            "landmarks_mb": 0.0 if lm is None else sum(getattr(lm, k).nbytes for k in lm.to_dict()) / 1e6,
+            "pct_refined": 100.0 * float(np.mean([bool(f.get("refinement") and f["refinement"]["refined"])
+                                                  for f in res["frames"]])),
             "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
             **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg", "pct_25cm_2deg",
                                  "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded")},
@@ -84,9 +90,36 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
             "train_routing": m.stats.get("routing")}
 
 
+def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: Capture, encoder,
+                  refine_ablation: bool = True) -> tuple[list[dict], dict]:
+    """The table's rows (and ``evaluate_many``'s results per row) for the built maps: each map gated, plus
+    Poker and MACE + fallback on the MACE map, plus (``refine_ablation``) the rows of ``UNREFINED`` without
+    the keypoint refinement."""
+    runs = {}  # label -> (map name, routing, fallback, keypoint refinement)
+    for name, m in maps.items():
+        runs[name] = (name, "gate", 0, True)
+        if name == "MACE" and len(m.experts) > 1:
+            runs["Poker"] = (name, "all", 0, True)
+            runs["MACE + fallback"] = (name, "gate", FALLBACK, True)
+    if refine_ablation:  # the paper's rows, without the refinement, on the same maps
+        for label, (name, routing, fallback, _) in list(runs.items()):
+            if label in UNREFINED and maps[name].landmarks is not None:
+                runs[f"{label} w/o refinement"] = (name, routing, fallback, False)
+    locs = {label: Localizer(maps[name], encoder, routing=routing, fallback=fallback,
+                             refine=RefineConfig(enabled=refine))
+            for label, (name, routing, fallback, refine) in runs.items()}
+    results = evaluate_many(locs, capture, "test")
+    rows = [_row(label, locs[label], maps[name], map_mb[name], results[label], capture,
+                 gate_scored=routing == "gate" and not fallback)
+            for label, (name, routing, fallback, _) in runs.items()]
+    return rows, results
+
+
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
-                           variants: tuple[str, ...] = LOCALIZATION_VARIANTS, keep_maps: Path | None = None) -> dict:
-    """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...)."""
+                           variants: tuple[str, ...] = LOCALIZATION_VARIANTS, keep_maps: Path | None = None,
+                           refine_ablation: bool = True) -> dict:
+    """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...).
+    ``refine_ablation``: also the rows of ``UNREFINED`` without the keypoint refinement (same maps)."""
     unknown = [v for v in variants if v not in LOCALIZATION_VARIANTS]
     if unknown or not variants:
         raise MaceError(f"unknown localization variant(s) {unknown}; choose from {', '.join(LOCALIZATION_VARIANTS)}")
@@ -104,18 +137,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             path = (keep_maps / f"{name.replace(' ', '_').replace('/', '')}.mace") if keep_maps else Path(tmp) / "scene.mace"
             maps[name] = build_map(capture, configs[name], path)
             map_mb[name] = path.stat().st_size / 1e6
-    runs = {}  # label -> (map name, routing, fallback)
-    for name, m in maps.items():
-        runs[name] = (name, "gate", 0)
-        if name == "MACE" and len(m.experts) > 1:
-            runs["Poker"] = (name, "all", 0)
-            runs["MACE + fallback"] = (name, "gate", FALLBACK)
-    locs = {label: Localizer(maps[name], encoder, routing=routing, fallback=fallback)
-            for label, (name, routing, fallback) in runs.items()}
-    results = evaluate_many(locs, capture, "test")
-    rows = [_row(label, locs[label], maps[name], map_mb[name], results[label], capture,
-                 gate_scored=routing == "gate" and not fallback)
-            for label, (name, routing, fallback) in runs.items()]
+    rows, results = evaluate_maps(maps, map_mb, capture, encoder, refine_ablation)
     if figure is not None and "MACE" in maps:
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
@@ -132,7 +154,10 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate; "
                       "experts_run_mean of them)",
                       "usage_max_over_min: queries routed to the busiest / the least used expert",
-                      "*_unguarded: medians over RANSAC's poses before the not-localized guard"]}
+                      "*_unguarded: medians over RANSAC's poses before the not-localized guard (over the refined "
+                      "poses where the keypoint refinement held)",
+                      "every row refines its expert's pose on the map's landmarks (localize.refine) unless it says "
+                      "'w/o refinement': those are the same maps and routing with the experts' PnP poses only"]}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -57,6 +57,9 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
     p.add_argument("--spread-targets", type=float, default=d.triangulation.spread_px, metavar="PX",
                    help="cells without a triangulated keypoint take the depth of the nearest one within PX pixels "
                         f"(0 = off; default {d.triangulation.spread_px:g})")
+    p.add_argument("--no-landmarks", action="store_true",
+                   help="do not keep the triangulated keypoints in the map (smaller map; the localizer then has no "
+                        "keypoint refinement)")
     if decoder:  # (`bench core` compares its own list of centre counts)
         p.add_argument("--decoder-centres", type=int, default=d.decoder_centres,
                        help="position-decoder centres per expert (k-means of its cameras; at most one per 4 "
@@ -98,4 +101,4 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
-                               decoder_centres=centres)
+                               decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False))

@@ -12,6 +12,7 @@ from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.evaluate import evaluate, write_pose_lines
 from mace_engine.localize.localizer import ROUTINGS, Localizer
 from mace_engine.localize.pnp import PnPConfig
+from mace_engine.localize.refine import RefineConfig
 from mace_engine.model.mapfile import load_map
 from mace_engine.precision import PRECISIONS, bf16_from_precision
 
@@ -33,6 +34,9 @@ def add_pnp_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fallback", type=int, default=0, metavar="N",
                    help="with the gate: when the routed expert does not localize an image, the next N experts in the "
                         "gate's order try it (most inliers win); 0: one expert per image")
+    p.add_argument("--no-refine", action="store_true",
+                   help="no keypoint refinement: report the expert's PnP pose (the paper's MACE; maps without "
+                        "landmarks never refine)")
 
 
 def pnp_config_from_args(args: argparse.Namespace) -> PnPConfig:
@@ -44,7 +48,7 @@ def localizer_from_args(args: argparse.Namespace) -> Localizer:
     m = load_map(args.map)
     enc = encoder_from_info(m.encoder, args.encoder_path)
     return Localizer(m, enc, pnp_config_from_args(args), bf16=bf16_from_precision(args.precision),
-                     routing=args.routing, fallback=args.fallback)
+                     routing=args.routing, fallback=args.fallback, refine=RefineConfig(enabled=not args.no_refine))
 
 
 def register(sub) -> None:

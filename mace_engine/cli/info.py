@@ -58,6 +58,7 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,
             "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
             "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None, "mapping_cameras": len(cams),
+            "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
             "mapping_s": m.stats.get("mapping_s"), "config": m.config,
             **({"mapping_cameras_list": cams} if cameras else {})}
@@ -73,6 +74,8 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"encoder  {s['encoder']['spec']} ({s['encoder']['channels']}-d)\n"
           f"experts  {s['experts']} x head width {s['head_width']}, {s['head_blocks']} block(s), "
           f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {'yes' if s['gate'] else 'no'}\n"
+          f"refine   {s['landmarks']} landmarks" + (" (keypoint refinement)\n" if s["landmarks"] else
+                                                     " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
           f"{s['unit']}; working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}")

@@ -7,7 +7,11 @@ not localize (the most inliers win; it stops at the first that localizes): a loc
 one expert, a rejected one up to ``1 + fallback``.
 
 Cells the map was built without (too little texture, ``BufferConfig.min_cell_std``) are left out of PnP
-too, and the inlier ratio of the not-localized guard is over the cells kept."""
+too, and the inlier ratio of the not-localized guard is over the cells kept.
+
+Keypoint refinement (``localize.refine``; maps with landmarks, on unless ``RefineConfig(enabled=False)``):
+the chosen expert's pose, or RANSAC's where the guard rejected it, is refined on the map's triangulated
+keypoints matched to the query's own; the expert's pose stands where the refinement does not hold."""
 from __future__ import annotations
 
 import time
@@ -19,6 +23,7 @@ import torch
 from mace_engine.encoders import Encoder, cell_centers
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.localize.pnp import PnPConfig, PnPResult, solve_pnp
+from mace_engine.localize.refine import RefineConfig, refine_pose
 from mace_engine.model.gate import embed, gate_from_state_dict
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.precision import resolve_bf16
@@ -35,6 +40,8 @@ class LocalizeResult:
     confidence: float = 1.0  # the gate's probability for the routed expert (1 with one expert)
     routed: int | None = None  # the gate's first choice (None: same as ``expert``)
     experts_run: int = 1
+    #: Keypoint refinement: ``{"refined": bool, "matches": int, "inliers": int}``; None when it did not run.
+    refinement: dict | None = None
 
     def to_dict(self) -> dict:
         """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
@@ -42,12 +49,13 @@ class LocalizeResult:
         return {"localized": p.localized, "c2w": p.c2w_44.tolist() if p.localized else None, "inliers": p.inliers,
                 "inlier_ratio": p.inlier_ratio, "expert": self.expert, "gate_confidence": self.confidence,
                 "reason": p.reason, "timings_ms": self.timings_ms,
-                "routed_expert": self.expert if self.routed is None else self.routed, "experts_run": self.experts_run}
+                "routed_expert": self.expert if self.routed is None else self.routed, "experts_run": self.experts_run,
+                "refinement": self.refinement}
 
 
 class Localizer:
     def __init__(self, scene_map: SceneMap, encoder: Encoder, pnp: PnPConfig = PnPConfig(), bf16: bool | None = None,
-                 routing: str = "gate", fallback: int = 0):
+                 routing: str = "gate", fallback: int = 0, refine: RefineConfig = RefineConfig()):
         if routing not in ROUTINGS:
             raise ValueError(f"routing must be one of {ROUTINGS}, got {routing!r}")
         if fallback < 0:
@@ -61,6 +69,15 @@ class Localizer:
         self.gate = gate_from_state_dict(scene_map.gate["state_dict"]) if scene_map.gate else None
         # Maps from before the texture filter have no such key: they used every cell.
         self.min_cell_std = float(scene_map.config.get("map", {}).get("buffer", {}).get("min_cell_std", 0.0))
+        self.refine = refine
+        self._detector = None  # the keypoint detector, made on the first refinement
+        self._refine_s = 0.0   # time spent refining in the current ``localize`` call
+        self._kps = None       # the current image's keypoints and descriptors, once detected
+
+    @property
+    def refines(self) -> bool:
+        """Whether ``localize`` runs the keypoint refinement (enabled, and the map has landmarks)."""
+        return self.refine.enabled and self.map.landmarks is not None and len(self.map.landmarks) > 0
 
     @torch.no_grad()
     def route(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[int, float]:
@@ -129,11 +146,14 @@ class Localizer:
         conf = timings.pop("confidence")
         t2 = time.perf_counter()
         routed = expert = order[0]
+        self._refine_s, self._kps = 0.0, None
         res = self.solve(image_HW3, K_33, feats, expert, pts_N3, cells)
+        refinement = None
         if self.routing == "all":
             others = order[1:]
             conf = float("nan") if others else conf  # Poker has no routed expert to be confident in
         else:
+            res, refinement = self._refined(image_HW3, K_33, res)  # before any fallback: cheaper than an expert
             others = [] if res.localized else order[1:1 + self.fallback]
         run = 1
         for k in others:
@@ -141,8 +161,45 @@ class Localizer:
             run += 1
             if r.inliers > res.inliers:
                 res, expert = r, k
+                if self.routing == "gate":
+                    res, refinement = self._refined(image_HW3, K_33, res)
             if self.routing == "gate" and res.localized:
                 break
+        if self.routing == "all":  # Poker: the expert with the most inliers wins, then its pose is refined
+            res, refinement = self._refined(image_HW3, K_33, res)
         t3 = time.perf_counter()
-        return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}, conf,
-                              routed, run)
+        return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2 - self._refine_s),
+                                            "refine": 1e3 * self._refine_s, "total": 1e3 * (t3 - t0)},
+                              conf, routed, run, refinement)
+
+    def _refined(self, image_HW3: np.ndarray, K_33: np.ndarray, res: PnPResult) -> tuple[PnPResult, dict | None]:
+        """``res`` with its pose refined on the landmarks, or unchanged where the refinement does not hold (or
+        does not run: ``refines``); the refinement's record, None when it did not run."""
+        if not self.refines:
+            return res, None
+        t0 = time.perf_counter()
+        try:
+            return self._refine_once(image_HW3, K_33, res)
+        finally:
+            self._refine_s += time.perf_counter() - t0
+
+    def _refine_once(self, image_HW3: np.ndarray, K_33: np.ndarray, res: PnPResult) -> tuple[PnPResult, dict | None]:
+        prior = res.c2w_44 if res.localized else (res.estimate_c2w_44 if self.refine.from_rejected else None)
+        if prior is None:
+            return res, None
+        if self._detector is None:
+            from mace_engine.encoders.keypoints import KeypointDetector
+
+            tri = self.map.config.get("map", {}).get("triangulation", {})  # detect as the mapping did
+            self._detector = KeypointDetector(**{k: v for k, v in (("top_k", tri.get("keypoints")),
+                                                                  ("detection_threshold", tri.get("detection_threshold")))
+                                                 if v is not None})
+        if self._kps is None:  # once per image, however many experts' poses are refined
+            self._kps = self._detector(image_HW3)
+        kp_N2, desc_NC = self._kps
+        H, W = image_HW3.shape[:2]
+        r = refine_pose(kp_N2, desc_NC.astype(np.float32), K_33, W, H, prior, self.map.landmarks, self.refine)
+        info = {"refined": r.c2w_44 is not None, "matches": r.matches, "inliers": r.inliers}
+        if r.c2w_44 is None:
+            return res, info
+        return PnPResult(True, r.c2w_44, res.inliers, res.inlier_ratio, "", r.c2w_44), info

@@ -5,8 +5,9 @@ A dict saved with ``torch.save`` holding only tensors, numbers, strings, lists a
 ``format`` ("mace-map"), ``version``, ``encoder`` (spec, channels, weights hash; the weights themselves
 are not stored), ``short_side`` (working resolution), ``experts`` (head state_dicts; the architecture
 is read back from them), ``gate`` (None until MACE), ``config`` (training settings), ``scene`` (unit,
-mapping cameras: name, K, size, camera-to-world in OpenCV axes, expert), ``stats`` (timings).
-Written atomically.
+mapping cameras: name, K, size, camera-to-world in OpenCV axes, expert), ``stats`` (timings),
+``landmarks`` (optional: the triangulated keypoints the localizer's keypoint refinement matches,
+``model.landmarks``; maps without them localize without refinement). Written atomically.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import torch
 from mace_engine.atomic import atomic_file
 from mace_engine.errors import MaceError
 from mace_engine.model.head import ExpertHead, head_from_state_dict
+from mace_engine.model.landmarks import Landmarks
 
 FORMAT, VERSION = "mace-map", 1
 
@@ -31,6 +33,7 @@ class SceneMap:
     scene: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
     gate: dict | None = None
+    landmarks: Landmarks | None = None
 
     def expert_bytes(self) -> int:
         return sum(p.numel() * 2 for p in self.experts[0].parameters())  # stored in fp16
@@ -39,7 +42,8 @@ class SceneMap:
         return {"format": FORMAT, "version": VERSION, "encoder": self.encoder, "short_side": self.short_side,
                 "experts": [{k: (v.half() if v.is_floating_point() and k != "centres" else v)
                              for k, v in h.state_dict().items()} for h in self.experts],
-                "gate": self.gate, "config": self.config, "scene": self.scene, "stats": self.stats}
+                "gate": self.gate, "config": self.config, "scene": self.scene, "stats": self.stats,
+                "landmarks": None if self.landmarks is None else self.landmarks.to_dict()}
 
 
 def save_map(m: SceneMap, path: Path) -> None:
@@ -64,5 +68,11 @@ def load_map(path: Path) -> SceneMap:
         experts = [head_from_state_dict({k: v.float() for k, v in sd.items()}) for sd in d["experts"]]
     except (KeyError, RuntimeError, ValueError) as e:
         raise MaceError(f"{path}: expert weights do not describe a head ({e})") from None
+    landmarks = None
+    if d.get("landmarks") is not None:
+        try:
+            landmarks = Landmarks.from_dict(d["landmarks"])
+        except (KeyError, AttributeError, TypeError, ValueError) as e:
+            raise MaceError(f"{path}: landmarks are malformed ({e})") from None
     return SceneMap(encoder=d["encoder"], short_side=int(d["short_side"]), experts=experts, config=d.get("config", {}),
-                    scene=d.get("scene", {}), stats=d.get("stats", {}), gate=d.get("gate"))
+                    scene=d.get("scene", {}), stats=d.get("stats", {}), gate=d.get("gate"), landmarks=landmarks)

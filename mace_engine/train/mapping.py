@@ -22,6 +22,7 @@ from mace_engine.encoders import make_encoder
 from mace_engine.model.gate import Gate, GateConfig
 from mace_engine.model.head import ExpertHead, HeadConfig
 from mace_engine.model.kmeans import kmeans
+from mace_engine.model.landmarks import Landmarks
 from mace_engine.model.mapfile import SceneMap, save_map
 from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
@@ -58,6 +59,9 @@ class MapConfig:
     overlap: float = 0.0
     #: How the cells' depth targets are triangulated (used when ``train.loss.triangulation`` > 0).
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    #: Keep the triangulated keypoints in the map for the localizer's keypoint refinement
+    #: (``localize.refine``; triangulates even when the loss has no triangulation term).
+    landmarks: bool = True
     seed: int = 0
 
 
@@ -131,13 +135,16 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     t0 = time.perf_counter()
     encoder = make_encoder(cfg.encoder)
     images = load_images(frames, cfg.buffer.short_side)
-    points, t_tri = None, 0.0
-    if cfg.train.loss.triangulation > 0:
+    points, t_tri, landmarks = None, 0.0, None
+    c2ws_F44 = np.stack([f.c2w_44 for f in frames])
+    if cfg.train.loss.triangulation > 0 or cfg.landmarks:
         t1 = time.perf_counter()
-        points = triangulate_frames([im for im, _, _ in images], [K for _, K, _ in images],
-                                    np.stack([f.c2w_44 for f in frames]), cfg.triangulation)
+        points = triangulate_frames([im for im, _, _ in images], [K for _, K, _ in images], c2ws_F44,
+                                    cfg.triangulation)
+        landmarks = Landmarks.from_frames(points, c2ws_F44) if cfg.landmarks else None
         t_tri = time.perf_counter() - t1
-    buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed, images=images, points_F=points)
+    buf = build_buffer(encoder, frames, cfg.buffer, seed=cfg.seed, images=images,
+                       points_F=points if cfg.train.loss.triangulation > 0 else None)
     t_buffer = time.perf_counter() - t0
     K = cfg.experts if cfg.experts > 0 else auto_experts(positions)
     labels, centres_K3 = partition_cameras(positions, K, cfg.seed)
@@ -145,6 +152,7 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     stats = {"buffer_s": t_buffer, "triangulation_s": t_tri, "buffer_cells": len(buf),
              "buffer_mb": buf.memory_bytes() / 1e6,
              "triangulated_points": int(sum(len(p.points_M3) for p in points)) if points is not None else 0,
+             "landmarks": len(landmarks) if landmarks is not None else 0,
              "cluster_sizes": np.bincount(labels, minlength=K).tolist(),
              "expert_frames": [len(m) for m in members]}
     if K == 1:
@@ -159,7 +167,7 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
         encoder=encoder.info.to_dict(), short_side=cfg.buffer.short_side, experts=heads,
         config={"map": _jsonable(asdict(cfg)), "experts": K},
         scene={"unit": capture.unit, "format": capture.format, "root": str(capture.root), "mapping_cameras": cams},
-        stats=stats, gate=gate_info)
+        stats=stats, gate=gate_info, landmarks=landmarks)
     if out is not None:
         save_map(scene_map, out)
     return scene_map
