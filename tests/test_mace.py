@@ -267,8 +267,10 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     experts, and writes the issue's JSON rows, the Markdown table and the routing figure."""
     out = tmp_path / "bench.json"
     md, png = tmp_path / "bench.md", tmp_path / "routing.png"
+    kept = tmp_path / "maps"
     mace("bench", "localization", tiny_scene, "--experts", "2", "--variants", "ACE,MACE", "--iterations", "60",
-         "--batch", "1024", "--width", "64", "--buffer", "30000", "--json", out, "--markdown", md, "--figure", png)
+         "--batch", "1024", "--width", "64", "--buffer", "30000", "--json", out, "--markdown", md, "--figure", png,
+         "--keep-maps", kept)
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
     assert data["precision"] in ("bf16", "fp32")
@@ -295,6 +297,20 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert rows["MACE"]["active_mb"] <= fb["active_mb"] <= rows["Poker"]["active_mb"]
     assert fb["pct_localized"] >= rows["MACE"]["pct_localized"]
     assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # --from-maps evaluates the kept maps again without mapping: the same rows, the map's own settings
+    again = tmp_path / "again.json"
+    mace("bench", "localization", tiny_scene, "--variants", "MACE", "--from-maps", kept, "--fallback", "0",
+         "--json", again)
+    data2 = json.loads(again.read_text())
+    rows2 = {r["method"]: r for r in data2["rows"]}
+    assert set(rows2) == {"MACE", "Poker", "MACE + fallback", "MACE w/o refinement", "Poker w/o refinement"}
+    assert (data2["width"], data2["iterations"], data2["experts"]) == (64, 60, 2)
+    for name in ("MACE", "Poker"):
+        assert {k: rows2[name][k] for k in ("map_mb", "mapping_s", "median_t_cm", "pct_localized")} == \
+            {k: rows[name][k] for k in ("map_mb", "mapping_s", "median_t_cm", "pct_localized")}
+    assert rows2["MACE + fallback"]["experts_run_mean"] == 1.0  # --fallback 0: the routed expert only
+    with pytest.raises(AssertionError, match="no map file"):
+        mace("bench", "localization", tiny_scene, "--variants", "ACE,MACE w/o decoder", "--from-maps", kept)
 
 
 def test_map_keeps_landmarks_and_refinement_moves_a_perturbed_pose_toward_the_truth(k2_map, tiny_scene):

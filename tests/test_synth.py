@@ -153,7 +153,10 @@ def test_interrupted_render_resumes_where_it_stopped(tmp_path, tiny_scene):
     spec = {**full, "frames": full["frames"][::22]}
     out = tmp_path / "scene"
     (tmp_path / "spec.json").write_text(json.dumps(spec))
-    code = ("import json, sys; from pathlib import Path; from mace_engine.synth.generate import SynthConfig, "
+    # The default SIGINT handler, as in a terminal: a job started in the background (`cmd &`) inherits
+    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler (the render ran to the end).
+    code = ("import json, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from pathlib import Path; from mace_engine.synth.generate import SynthConfig, "
             "render_resumable; render_resumable(json.loads(Path(sys.argv[1]).read_text()), Path(sys.argv[2]), "
             "SynthConfig())")
     p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "spec.json"), str(out)])

@@ -16,11 +16,12 @@ import torch
 from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.data import Capture, load_capture
 from mace_engine.encoders import make_encoder
+from mace_engine.encoders.registry import encoder_from_info
 from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.refine import RefineConfig
-from mace_engine.model.mapfile import SceneMap
+from mace_engine.model.mapfile import SceneMap, load_map
 from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.buffer import to_tensor
@@ -32,7 +33,9 @@ COLUMNS = ["method", "experts", "map_mb", "active_mb", "mapping_s", "latency_ms_
            "usage_max_over_min", "routing_accuracy", "experts_run_mean"]
 
 UNREFINED = ("ACE", "MACE", "Poker")  # rows also run without the keypoint refinement
-FALLBACK = 1  # the "MACE + fallback" row: the gate's runner-up tries what the routed expert does not localize
+#: The "MACE + fallback" row's experts after the routed one (None: all the others, in the gate's order, until
+#: one localizes). On the default town the runner-up alone missed a query that the third expert localizes.
+FALLBACK: int | None = None
 
 
 def active_mb(m: SceneMap, experts_run: float) -> float:
@@ -91,16 +94,16 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
 
 
 def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: Capture, encoder,
-                  refine_ablation: bool = True) -> tuple[list[dict], dict]:
+                  refine_ablation: bool = True, fallback: int | None = FALLBACK) -> tuple[list[dict], dict]:
     """The table's rows (and ``evaluate_many``'s results per row) for the built maps: each map gated, plus
-    Poker and MACE + fallback on the MACE map, plus (``refine_ablation``) the rows of ``UNREFINED`` without
-    the keypoint refinement."""
+    Poker and MACE + fallback (``fallback`` experts after the routed one; None: all) on the MACE map, plus
+    (``refine_ablation``) the rows of ``UNREFINED`` without the keypoint refinement."""
     runs = {}  # label -> (map name, routing, fallback, keypoint refinement)
     for name, m in maps.items():
         runs[name] = (name, "gate", 0, True)
         if name == "MACE" and len(m.experts) > 1:
             runs["Poker"] = (name, "all", 0, True)
-            runs["MACE + fallback"] = (name, "gate", FALLBACK, True)
+            runs["MACE + fallback"] = (name, "gate", len(m.experts) - 1 if fallback is None else fallback, True)
     if refine_ablation:  # the paper's rows, without the refinement, on the same maps
         for label, (name, routing, fallback, _) in list(runs.items()):
             if label in UNREFINED and maps[name].landmarks is not None:
@@ -115,14 +118,28 @@ def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: 
     return rows, results
 
 
+def map_file_name(variant: str) -> str:
+    """The file a variant's map is kept in (``--keep-maps``, ``--from-maps``): ``MACE_wo_ALF-LB.mace``, ..."""
+    return f"{variant.replace(' ', '_').replace('/', '')}.mace"
+
+
 def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Path | None = None,
                            variants: tuple[str, ...] = LOCALIZATION_VARIANTS, keep_maps: Path | None = None,
-                           refine_ablation: bool = True) -> dict:
-    """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...).
-    ``refine_ablation``: also the rows of ``UNREFINED`` without the keypoint refinement (same maps)."""
+                           refine_ablation: bool = True, fallback: int | None = FALLBACK,
+                           from_maps: Path | None = None) -> dict:
+    """``keep_maps``: a folder to keep the map files in (``ACE.mace``, ``MACE.mace``, ...); ``from_maps``: a
+    folder an earlier run kept them in, evaluated instead of mapping again (their mapping_s is the earlier
+    run's). ``refine_ablation``: also the rows of ``UNREFINED`` without the keypoint refinement (same maps).
+    ``fallback``: the MACE + fallback row's experts after the routed one (None: all the others)."""
     unknown = [v for v in variants if v not in LOCALIZATION_VARIANTS]
     if unknown or not variants:
         raise MaceError(f"unknown localization variant(s) {unknown}; choose from {', '.join(LOCALIZATION_VARIANTS)}")
+    if fallback is not None and fallback < 0:
+        raise MaceError(f"--fallback must be >= 0 experts, got {fallback}")
+    if from_maps is not None:
+        missing = [str(from_maps / map_file_name(v)) for v in variants if not (from_maps / map_file_name(v)).is_file()]
+        if missing:
+            raise MaceError(f"--from-maps: no map file {', '.join(missing)} (kept by --keep-maps)")
     if keep_maps is not None:
         keep_maps.mkdir(parents=True, exist_ok=True)
     capture = load_capture(data)
@@ -130,14 +147,26 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                "MACE": dataclasses.replace(cfg, experts=experts),
                "MACE w/o ALF-LB": dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False)),
                "MACE w/o decoder": dataclasses.replace(cfg, experts=experts, decoder_centres=1)}
-    encoder = make_encoder(cfg.encoder)
+    encoder = make_encoder(cfg.encoder) if from_maps is None else None
     maps, map_mb = {}, {}
     for name in variants:  # every map first: their localizers then run interleaved (evaluate_many)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = (keep_maps / f"{name.replace(' ', '_').replace('/', '')}.mace") if keep_maps else Path(tmp) / "scene.mace"
-            maps[name] = build_map(capture, configs[name], path)
+        if from_maps is not None:
+            path = from_maps / map_file_name(name)
+            maps[name] = load_map(path)
             map_mb[name] = path.stat().st_size / 1e6
-    rows, results = evaluate_maps(maps, map_mb, capture, encoder, refine_ablation)
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            path = (keep_maps / map_file_name(name)) if keep_maps else Path(tmp) / "scene.mace"
+            build_map(capture, configs[name], path)
+            maps[name] = load_map(path)  # the file as saved (fp16 experts): what a user localizes with
+            map_mb[name] = path.stat().st_size / 1e6
+    if from_maps is not None:  # the maps' own settings, not the command line's
+        mc = next(iter(maps.values())).config["map"]
+        encoder = encoder_from_info(next(iter(maps.values())).encoder)
+        cfg = dataclasses.replace(cfg, width=mc["width"], train=dataclasses.replace(
+            cfg.train, iterations=mc["train"]["iterations"], batch=mc["train"]["batch"], bf16=mc["train"]["bf16"]))
+        experts = len(maps["MACE"].experts) if "MACE" in maps else experts
+    rows, results = evaluate_maps(maps, map_mb, capture, encoder, refine_ablation, fallback)
     if figure is not None and "MACE" in maps:
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
@@ -149,15 +178,17 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "latency: every map is built first, then each query is localized by every row in turn "
                       "(order rotating), so the latencies share the machine's state",
-                      f"MACE + fallback: the same map and gate; when the routed expert does not localize a query, "
-                      f"the next {FALLBACK} in the gate's order tries it (most inliers win)",
+                      "MACE + fallback: the same map and gate; when the routed expert does not localize a query, "
+                      + ("the others try it in the gate's order until one does" if fallback is None else
+                         f"the next {fallback} in the gate's order try it until one does (most inliers win)"),
                       "active_mb: weights used per query (experts as stored, fp16, plus the gate; "
                       "experts_run_mean of them)",
                       "usage_max_over_min: queries routed to the busiest / the least used expert",
                       "*_unguarded: medians over RANSAC's poses before the not-localized guard (over the refined "
                       "poses where the keypoint refinement held)",
                       "every row refines its expert's pose on the map's landmarks (localize.refine) unless it says "
-                      "'w/o refinement': those are the same maps and routing with the experts' PnP poses only"]}
+                      "'w/o refinement': those are the same maps and routing with the experts' PnP poses only"]
+            + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -33,6 +33,11 @@ def register(sub) -> None:
     lo.add_argument("--variants", default=",".join(LOCALIZATION_VARIANTS),
                     help="comma-separated subset of the table's rows (Poker comes with MACE)")
     lo.add_argument("--keep-maps", type=Path, default=None, help="folder to keep the map files in (ACE.mace, MACE.mace, ...)")
+    lo.add_argument("--from-maps", type=Path, default=None,
+                    help="evaluate the maps an earlier --keep-maps run kept in this folder instead of mapping again")
+    lo.add_argument("--fallback", type=int, default=None, metavar="N",
+                    help="the 'MACE + fallback' row: experts after the routed one that try what it does not localize, "
+                         "in the gate's order, until one does (default: all the others)")
     _outputs(lo)
     lo.set_defaults(func=run_localization)
     sp = bsub.add_parser("splat", help="feed-forward Gaussian head vs per-scene 3DGS, same budget")
@@ -100,10 +105,11 @@ def run_localization(args: argparse.Namespace) -> int:
     from mace_engine.bench.localization import COLUMNS, run_localization_bench
 
     data = run_localization_bench(args.data, mapping_config(args), args.experts, args.figure,
-                                  tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps)
+                                  tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps,
+                                  fallback=args.fallback, from_maps=args.from_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations of {data['batch']} cells, "
-                       f"width {data['width']}, K = {args.experts})"))
+                       f"width {data['width']}, K = {data['experts']})"))
     return 0
 
 
