@@ -1,7 +1,7 @@
 """How the keypoint refinement's settings change a map's accuracy (``localize.refine``).
 
 usage: python scripts/keypoint_refine.py MAP DATA [--frames 8] [--radius-px 24] [--px 2,3,4] [--min-inliers 50]
-       [--no-rejected] [--save MAP_WITH_LANDMARKS]
+       [--rematch 0,1] [--rematch-px 8] [--no-rejected] [--save MAP_WITH_LANDMARKS]
 
 Localizes the test split with the map's gate and experts and the engine's refinement at each RANSAC
 threshold of ``--px`` (per 240 px of the working short side), after the row of the experts' own poses.
@@ -46,6 +46,9 @@ def main() -> None:
     ap.add_argument("--radius-px", type=float, default=d.radius_px)
     ap.add_argument("--px", default=f"{d.reproj_px_per_240:g}")
     ap.add_argument("--min-inliers", type=int, default=d.min_inliers)
+    ap.add_argument("--rematch", default=f"{d.rematch_passes}",
+                    help="comma-separated rematch passes to compare (each at --rematch-px)")
+    ap.add_argument("--rematch-px", type=float, default=d.rematch_px)
     ap.add_argument("--no-rejected", action="store_true", help="refine only the poses the guard accepted")
     ap.add_argument("--save", type=Path, default=None)
     args = ap.parse_args()
@@ -60,11 +63,13 @@ def main() -> None:
                                from_rejected=not args.no_rejected)
     locs = {"experts' poses": Localizer(scene_map, enc, refine=dataclasses.replace(base, enabled=False))}
     for px in (float(x) for x in args.px.split(",")):
-        locs[f"refined, {px:g} px"] = Localizer(scene_map, enc, refine=dataclasses.replace(base, reproj_px_per_240=px))
+        for n in (int(x) for x in args.rematch.split(",")):
+            cfg = dataclasses.replace(base, reproj_px_per_240=px, rematch_passes=n, rematch_px=args.rematch_px)
+            locs[f"refined, {px:g} px" + (f", +{n} at {args.rematch_px:g} px" if n else "")] = Localizer(scene_map, enc, refine=cfg)
     for name, res in evaluate_many(locs, capture, "test").items():
         s = res["summary"]
         refined = np.mean([bool(f["refinement"] and f["refinement"]["refined"]) for f in res["frames"]])
-        print(f"{name:>18}: localized {s['pct_localized']:5.1f} %, within 25 cm / 2 deg {s['pct_25cm_2deg']:5.1f} %, "
+        print(f"{name:>30}: localized {s['pct_localized']:5.1f} %, within 25 cm / 2 deg {s['pct_25cm_2deg']:5.1f} %, "
               f"10 cm / 5 deg {s['pct_10cm_5deg']:5.1f} %, median {s['median_t_cm']:6.1f} cm / {s['median_r_deg']:5.2f} deg, "
               f"latency {s['latency_ms_median']:5.1f} ms, refined {100 * refined:5.1f} %", flush=True)
 

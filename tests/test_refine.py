@@ -94,3 +94,28 @@ def test_landmarks_travel_in_the_map_file(tmp_path):
     torch.save(d, tmp_path / "bad.mace")
     with pytest.raises(MaceError, match="bad.mace: landmarks are malformed"):
         load_map(tmp_path / "bad.mace")
+
+
+def test_rematch_pass_drops_the_decoys_the_wide_window_let_in():
+    """Half the landmarks have a decoy: the same descriptor, 12-20 px away in the view (a repeated
+    texture). From a prior 20 cm / 1 deg off, the 24 px window lets the decoys win those keypoints (they
+    come first, so they win the tie); the pose still holds on the other half. One rematch pass from that
+    pose, within 8 px, leaves the decoys out and keeps nearly every keypoint."""
+    true_c2w, px_N2, pts_N3, desc_NC, _ = _scene()
+    rng = np.random.default_rng(3)
+    half = np.arange(0, len(px_N2), 2)
+    ang = rng.uniform(0, 2 * np.pi, len(half))
+    off_D2 = rng.uniform(12, 20, len(half))[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    z_D = pts_N3[half, 2]
+    decoy_px = px_N2[half] + off_D2
+    decoy_D3 = np.concatenate([(decoy_px - K_33[:2, 2]) / K_33[0, 0] * z_D[:, None], z_D[:, None]], axis=1)
+    fp = FramePoints(np.concatenate([decoy_px, px_N2]), np.concatenate([decoy_D3, pts_N3]),
+                     np.concatenate([desc_NC[half], desc_NC]).astype(np.float16))
+    lm = Landmarks.from_frames([fp], true_c2w[None])
+    prior = rigid_from_Rt(_rot_z(1.0), np.array([0.2, -0.1, 0.15]))
+    kp_N2 = px_N2 + np.random.default_rng(1).normal(0, 0.3, px_N2.shape)
+    once = refine_pose(kp_N2, desc_NC, K_33, W, H, prior, lm, RefineConfig(rematch_passes=0))
+    twice = refine_pose(kp_N2, desc_NC, K_33, W, H, prior, lm, RefineConfig(rematch_passes=1, rematch_px=8.0))
+    assert once.c2w_44 is not None and once.inliers < 0.75 * len(px_N2)
+    assert twice.c2w_44 is not None and twice.inliers > 0.9 * len(px_N2) > once.inliers
+    assert pose_errors(true_c2w, twice.c2w_44)[0] < 0.03

@@ -39,6 +39,12 @@ class RefineConfig:
     min_inliers: int = 50
     min_inlier_ratio: float = 0.3   # of the guided matches
     from_rejected: bool = True
+    #: Passes after the first, each from the previous refined pose with candidates within ``rematch_px``
+    #: (the prior is then a few pixels off, so a tighter window leaves fewer wrong candidates). One pass on
+    #: the default town's K = 4 map: the same share within 25 cm / 2 deg, 10 cm / 5 deg 85.8 -> 88.3 %,
+    #: median 4.1 -> 3.9 cm, +9 ms a query (``scripts/keypoint_refine.py MAP DATA --rematch 0,1``).
+    rematch_passes: int = 1
+    rematch_px: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -72,11 +78,22 @@ def guided_matches(kp_N2: np.ndarray, desc_NC: np.ndarray, K_33: np.ndarray, c2w
 def refine_pose(kp_N2: np.ndarray, desc_NC: np.ndarray, K_33: np.ndarray, width: int, height: int,
                 prior_c2w_44: np.ndarray, landmarks: Landmarks, cfg: RefineConfig = RefineConfig()) -> Refinement:
     """The pose from the query's keypoints (pixels ``kp_N2``, unit descriptors ``desc_NC``) matched to the
-    landmarks near ``prior_c2w_44``."""
+    landmarks near ``prior_c2w_44``; then ``rematch_passes`` more from the refined pose while they hold."""
+    best = _refine_from(kp_N2, desc_NC, K_33, width, height, prior_c2w_44, landmarks, cfg, cfg.radius_px)
+    for _ in range(cfg.rematch_passes if best.c2w_44 is not None else 0):
+        r = _refine_from(kp_N2, desc_NC, K_33, width, height, best.c2w_44, landmarks, cfg, cfg.rematch_px)
+        if r.c2w_44 is None:
+            break
+        best = r
+    return best
+
+
+def _refine_from(kp_N2, desc_NC, K_33, width, height, prior_c2w_44, landmarks: Landmarks, cfg: RefineConfig,
+                 radius_px: float) -> Refinement:
     idx_L = landmarks.of_frames(landmarks.near_frames(prior_c2w_44, cfg.frames, cfg.max_view_angle_deg))
     points_L3 = landmarks.points_L3[idx_L]
     qi, li = guided_matches(kp_N2, desc_NC, K_33, prior_c2w_44, points_L3, landmarks.descriptors(idx_L),
-                            cfg.radius_px, cfg.min_cosine)
+                            radius_px, cfg.min_cosine)
     px = cfg.reproj_px_per_240 * min(width, height) / 240.0
     res: PnPResult = solve_pnp(kp_N2[qi], points_L3[li], K_33, width, height,
                                PnPConfig(reproj_px=px, min_inliers=cfg.min_inliers,
