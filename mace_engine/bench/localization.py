@@ -105,16 +105,15 @@ def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: 
             runs["Poker"] = (name, "all", 0, True)
             runs["MACE + fallback"] = (name, "gate", len(m.experts) - 1 if fallback is None else fallback, True)
     if refine_ablation:  # the paper's rows, without the refinement, on the same maps
-        for label, (name, routing, fallback, _) in list(runs.items()):
+        for label, (name, routing, fb, _) in list(runs.items()):  # fb: the row's, not the parameter
             if label in UNREFINED and maps[name].landmarks is not None:
-                runs[f"{label} w/o refinement"] = (name, routing, fallback, False)
-    locs = {label: Localizer(maps[name], encoder, routing=routing, fallback=fallback,
-                             refine=RefineConfig(enabled=refine))
-            for label, (name, routing, fallback, refine) in runs.items()}
+                runs[f"{label} w/o refinement"] = (name, routing, fb, False)
+    locs = {label: Localizer(maps[name], encoder, routing=routing, fallback=fb, refine=RefineConfig(enabled=refine))
+            for label, (name, routing, fb, refine) in runs.items()}
     results = evaluate_many(locs, capture, "test")
     rows = [_row(label, locs[label], maps[name], map_mb[name], results[label], capture,
-                 gate_scored=routing == "gate" and not fallback)
-            for label, (name, routing, fallback, _) in runs.items()]
+                 gate_scored=routing == "gate" and not fb)
+            for label, (name, routing, fb, _) in runs.items()]
     return rows, results
 
 
@@ -147,22 +146,20 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                "MACE": dataclasses.replace(cfg, experts=experts),
                "MACE w/o ALF-LB": dataclasses.replace(cfg, experts=experts, balance=BalanceConfig(enabled=False)),
                "MACE w/o decoder": dataclasses.replace(cfg, experts=experts, decoder_centres=1)}
-    encoder = make_encoder(cfg.encoder) if from_maps is None else None
     maps, map_mb = {}, {}
     for name in variants:  # every map first: their localizers then run interleaved (evaluate_many)
-        if from_maps is not None:
-            path = from_maps / map_file_name(name)
-            maps[name] = load_map(path)
-            map_mb[name] = path.stat().st_size / 1e6
-            continue
         with tempfile.TemporaryDirectory() as tmp:
-            path = (keep_maps / map_file_name(name)) if keep_maps else Path(tmp) / "scene.mace"
-            build_map(capture, configs[name], path)
+            path = (from_maps or keep_maps or Path(tmp)) / map_file_name(name)
+            if from_maps is None:
+                build_map(capture, configs[name], path)
             maps[name] = load_map(path)  # the file as saved (fp16 experts): what a user localizes with
             map_mb[name] = path.stat().st_size / 1e6
-    if from_maps is not None:  # the maps' own settings, not the command line's
-        mc = next(iter(maps.values())).config["map"]
-        encoder = encoder_from_info(next(iter(maps.values())).encoder)
+    if from_maps is None:
+        encoder = make_encoder(cfg.encoder)
+    else:  # the maps' own settings, not the command line's
+        first = next(iter(maps.values()))
+        mc = first.config["map"]
+        encoder = encoder_from_info(first.encoder)
         cfg = dataclasses.replace(cfg, width=mc["width"], train=dataclasses.replace(
             cfg.train, iterations=mc["train"]["iterations"], batch=mc["train"]["batch"], bf16=mc["train"]["bf16"]))
         experts = len(maps["MACE"].experts) if "MACE" in maps else experts
