@@ -1,6 +1,6 @@
 """``mace bench localization DATA``: the paper's table in one run on one machine: ACE (1 expert), Poker
-(the MACE map's K experts, all run, most inliers win), MACE, MACE + fallback (the same map; the gate's
-runner-up tries the images the routed expert does not localize), MACE w/o ALF-LB, MACE w/o decoder, plus a
+(the MACE map's K experts, all run, most inliers win), MACE, MACE + fallback (the same map; the other experts, in the gate's
+order, try the images the routed expert does not localize until one does), MACE w/o ALF-LB, MACE w/o decoder, plus a
 figure (training cameras top-down coloured by the expert the gate routes them to; expert usage on the
 queries with and without balancing)."""
 from __future__ import annotations
