@@ -1,4 +1,5 @@
-"""Offline gate study on a K-expert map: every test query is localized by every expert once, then gates
+"""Offline gate study on a K-expert map (the gates it trains embed with per-channel mean and std, the embedding
+before the visual words; scripts/gate_embedding_study.py compares embeddings): every test query is localized by every expert once, then gates
 trained on the mapping images only, on a buffer's augmented views only, or on both (what build_map does
 since GateTrainConfig.augmented_views) are scored on those same results: how often the gate picks Poker's
 expert, and the routed pose errors.
@@ -51,12 +52,13 @@ t0 = time.time()
 # 1. every query x every expert
 Q = len(tests)
 inl = np.zeros((Q, K)); te = np.full((Q, K), np.inf); re = np.full((Q, K), np.inf); locd = np.zeros((Q, K), bool)
-qemb = []
+qemb, qemb_map = [], []  # mean/std (the gates this study trains), the map's own gate's input
 for i, f in enumerate(tests):
     img, Kq = load_frame_image(f, int(round(m.short_side * scale)))
     feats = enc(to_tensor(img)[None])[0]
     cells = loc.cells(img, *feats.shape[1:])
     qemb.append(embed(feats, torch.from_numpy(cells[0])))
+    qemb_map.append(loc.gate.embed(feats, torch.from_numpy(cells[0])))
     for k in range(K):
         r = loc.solve(img, Kq, feats, k, cells=cells)
         inl[i, k] = r.inliers; locd[i, k] = r.localized
@@ -75,7 +77,7 @@ def score(name, k_Q):
 score("Poker (most inliers)", poker)
 score("oracle (least t error)", np.argmin(np.where(np.isfinite(te), te, 1e9), 1))
 g0 = gate_from_state_dict(m.gate["state_dict"])
-score("map's gate", g0.route(qemb)[0].numpy())
+score("map's gate", g0.route(torch.stack(qemb_map))[0].numpy())
 # 2. training data: frames (as build_map) and augmented views from a fresh buffer
 bcfg = m.config["map"]["buffer"]
 bcfg = BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])})
@@ -114,7 +116,7 @@ if args.seeds > 1:
     for it in iterations:
         for seed in range(args.seeds):
             score(f"frames+views {it} its, seed {seed}", fresh_gate(E, T, it, seed).route(qemb)[0].numpy())
-    for seed in range(args.seeds):
+    for seed in range(args.seeds if g0.cfg.words == 0 else 0):  # continuing a VLAD gate needs VLAD samples
         g = gate_from_state_dict(m.gate["state_dict"])
         train_gate(g, E, T, replace(gcfg, iterations=gcfg.iterations // 2, seed=seed),
                    Balancer(g.bias_K, BalanceConfig()), 1.0)

@@ -11,6 +11,7 @@ import torch
 
 from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
 from mace_engine.train.balance import BalanceConfig, Balancer, gumbel_weights
+from mace_engine.train.gate_training import GateTrainConfig
 from mace_engine.train.partition import auto_experts, nearest_camera, partition_cameras, region_frames
 
 
@@ -117,6 +118,56 @@ def test_gate_state_dict_describes_itself():
     assert torch.equal(h.bias_K, g.bias_K) and h.cfg.experts == 3 and h.cfg.hidden == 32
 
 
+def test_gate_on_visual_words_saves_its_codebook_and_old_gates_still_load():
+    """A VLAD gate's words travel in its state dict (the map describes its gate); a mean/std gate's state
+    dict (maps before the words) has none and still builds a mean/std gate."""
+    from mace_engine.model.visual_words import visual_words
+
+    gen = torch.Generator().manual_seed(0)
+    words = visual_words(torch.randn(2000, 16, generator=gen), 8)
+    g = Gate(GateConfig(channels=16, experts=3, hidden=32, words=8), words)
+    h = gate_from_state_dict(g.state_dict())
+    feats = torch.randn(16, 6, 9, generator=gen)
+    assert h.cfg.words == 8 and torch.equal(h.words_WC, g.words_WC)
+    assert h.embed(feats).shape == (8 * 16,)
+    torch.testing.assert_close(g(g.embed(feats)[None]), h(h.embed(feats)[None]))
+    old = gate_from_state_dict(Gate(GateConfig(channels=16, experts=3, hidden=32)).state_dict())
+    assert old.cfg.words == 0 and old.words_WC is None and old.embed(feats).shape == (32,)
+    with pytest.raises(ValueError, match="codebook"):
+        Gate(GateConfig(channels=16, experts=3, words=8), words[:4])
+
+
+def test_vlad_matches_its_definition_and_the_codebook_is_deterministic():
+    """VLAD against a loop over the words (unit residuals to the nearest word, summed, each word's sum and
+    then the whole normalised); spherical k-means gives unit words, the same for a seed, and words that
+    separate well-separated clusters."""
+    from mace_engine.model.visual_words import visual_words, vlad
+
+    gen = torch.Generator().manual_seed(1)
+    centres = 10 * torch.eye(16)[:4]  # four orthogonal directions: k-means++ seeds one word in each
+    feats = centres[torch.arange(400) % 4] + 0.5 * torch.randn(400, 16, generator=gen)
+    unit = torch.nn.functional.normalize(feats, dim=1)
+    for seed in range(5):
+        words = visual_words(feats, 4, seed=seed)
+        assert torch.equal(words, visual_words(feats, 4, seed=seed))
+        torch.testing.assert_close(words.norm(dim=1), torch.ones(4))
+        nearest = (unit @ words.T).argmax(1)
+        for w in range(4):  # converged: each word is the normalised mean of the features nearest it
+            torch.testing.assert_close(words[w], torch.nn.functional.normalize(unit[nearest == w].mean(0), dim=0))
+        assigned = [nearest[torch.arange(400) % 4 == c].unique().tolist() for c in range(4)]
+        assert all(len(a) == 1 for a in assigned) and len({a[0] for a in assigned}) == 4  # one word per cluster
+    words = torch.nn.functional.normalize(torch.randn(3, 16, generator=gen), dim=1)  # VLAD of any codebook
+    nearest = (unit @ words.T).argmax(1)
+    ref = []
+    for w in range(3):
+        r = (unit[nearest == w] - words[w]).sum(0)
+        ref.append(r / r.norm() if r.norm() > 0 else r)
+    ref = torch.cat(ref)
+    torch.testing.assert_close(vlad(feats, words), ref / ref.norm())
+    with pytest.raises(ValueError, match="at least"):
+        visual_words(feats[:3], 4)
+
+
 def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
     """The gate also trains on the buffer's augmented views: each view's input is ``embed`` over exactly its
     own cells, views with too few cells are left out, and the rows of all views cover the buffer once."""
@@ -135,6 +186,10 @@ def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
     emb, idx = view_embeddings(buf, rows_V)
     assert idx.tolist() == [0, 2] and 3 < MIN_EMBED_CELLS and emb.shape == (2, 32)
     torch.testing.assert_close(emb[1], embed(feats[view_N == 2].float().T))
+    words = torch.nn.functional.normalize(torch.randn(4, 16, generator=gen), dim=1)
+    emb_w, _ = view_embeddings(buf, rows_V, words)
+    assert emb_w.shape == (2, 64)
+    torch.testing.assert_close(emb_w[0], embed(feats[view_N == 0].float().T, None, words))
 
 
 def test_expert_losses_in_chunks_equal_each_images_own_loss():
@@ -189,7 +244,23 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     # the gate kept is trained afresh after the joint phase: its ALF-LB state starts at zero bias
     assert hist["final_gate"][0]["it"] == 0 and max(abs(b) for b in hist["final_gate"][0]["bias"]) < 0.01
     info = json.loads(mace("info", k2_map, "--json").stdout)
-    assert info["experts"] == 2 and info["gate"] is True
+    assert info["experts"] == 2 and info["gate"] is True and info["gate_words"] == GateTrainConfig().words > 0
+    assert m.gate["state_dict"]["words_WC"].shape == (GateTrainConfig().words, 64)  # the map holds its codebook
+    assert f"VLAD on {GateTrainConfig().words} visual words" in mace("info", k2_map).stdout
+
+
+def test_gate_words_option_reaches_the_config_and_rejects_negatives(tiny_scene, tmp_path):
+    import argparse
+
+    from mace_engine.cli.common import add_mapping_options, mapping_config
+
+    p = argparse.ArgumentParser()
+    add_mapping_options(p)
+    assert mapping_config(p.parse_args(["--gate-words", "0"])).gate.words == 0
+    assert mapping_config(p.parse_args([])).gate.words == GateTrainConfig().words
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "map", str(tiny_scene), "-o", str(tmp_path / "m.mace"),
+                        "--experts", "2", "--gate-words", "-1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "--gate-words must be >= 0" in r.stderr and not (tmp_path / "m.mace").exists()
 
 
 def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):

@@ -68,6 +68,10 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: an expert also trains on the other regions' mapping frames whose distance to its "
                         "region's centre is at most (1 + OVERLAP) times the distance to their own; 0 = disjoint "
                         f"regions (default {d.overlap:g})")
+    p.add_argument("--gate-words", type=int, default=d.gate.words, metavar="W",
+                   help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
+                        "of the mapping features); 0 = per-channel mean and std of the cells, the maps before "
+                        f"(default {d.gate.words})")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
@@ -96,9 +100,12 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
     if args.blocks < 0:
         raise MaceError(f"--blocks must be >= 0, got {args.blocks}")
+    if args.gate_words < 0:
+        raise MaceError(f"--gate-words must be >= 0, got {args.gate_words}")
     centres = getattr(args, "decoder_centres", d.decoder_centres)
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
-                               decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False))
+                               decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
+                               gate=dataclasses.replace(d.gate, words=args.gate_words))

@@ -57,11 +57,19 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
     return {"path": str(path), "file_mb": path.stat().st_size / 1e6, "encoder": m.encoder,
             "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,
             "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
-            "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None, "mapping_cameras": len(cams),
+            "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None,
+            "gate_words": int(m.gate["state_dict"]["words_WC"].shape[0]) if m.gate and "words_WC" in m.gate["state_dict"] else 0,
+            "mapping_cameras": len(cams),
             "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
             "mapping_s": m.stats.get("mapping_s"), "config": m.config,
             **({"mapping_cameras_list": cams} if cameras else {})}
+
+
+def _gate_text(s: dict) -> str:
+    if not s["gate"]:
+        return "no"
+    return f"VLAD on {s['gate_words']} visual words" if s["gate_words"] else "per-channel mean and std"
 
 
 def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
@@ -73,7 +81,7 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
     print(f"map      {s['path']} ({s['file_mb']:.1f} MB)\n"
           f"encoder  {s['encoder']['spec']} ({s['encoder']['channels']}-d)\n"
           f"experts  {s['experts']} x head width {s['head_width']}, {s['head_blocks']} block(s), "
-          f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {'yes' if s['gate'] else 'no'}\n"
+          f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {_gate_text(s)}\n"
           f"refine   {s['landmarks']} landmarks" + (" (keypoint refinement)\n" if s["landmarks"] else
                                                      " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "

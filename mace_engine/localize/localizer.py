@@ -24,7 +24,7 @@ from mace_engine.encoders import Encoder, cell_centers
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.localize.pnp import PnPConfig, PnPResult, solve_pnp
 from mace_engine.localize.refine import RefineConfig, refine_pose
-from mace_engine.model.gate import embed, gate_from_state_dict
+from mace_engine.model.gate import gate_from_state_dict
 from mace_engine.model.mapfile import SceneMap
 from mace_engine.precision import resolve_bf16
 from mace_engine.train.buffer import to_tensor
@@ -91,7 +91,7 @@ class Localizer:
         (a one-expert map) expert 0 with probability 1."""
         if self.gate is None:
             return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0]
-        p_K = self.gate.probs(embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])[0]
+        p_K = self.gate.probs(self.gate.embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])[0]
         return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy()
 
     @torch.no_grad()

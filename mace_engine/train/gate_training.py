@@ -44,19 +44,27 @@ class GateTrainConfig:
     # iterations), 120 queries: the gate picks Poker's expert for 81 % -> 92 %, 69 % -> 79 % localized,
     # median 3.5 -> 2.7-2.9 m (Poker's 2.7 m); scripts/gate_study.py.
     augmented_views: bool = True
+    # Visual words of the gate's VLAD embedding (0: per-channel mean and std, the maps before them).
+    # Default town, a K = 4 map, 120 queries, the same samples and targets, 3 gate seeds each
+    # (scripts/gate_embedding_study.py, docs/results/gate_embedding_study_default.txt): queries routed to an
+    # expert that puts them within 25 cm / 2 deg after refinement: mean/std 92.5 %, VLAD on 8 / 16 / 32 / 64
+    # words 97.2 / 99.4 / 98.9 / 100 % (a histogram of the same words: 76 / 86 / 96 / 97 %).
+    # 32 words: a 2048-d input, 2.1 MB of gate weights.
+    words: int = 32
     seed: int = 0
 
 
 @torch.no_grad()
-def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int, min_cell_std: float = 0.0) -> torch.Tensor:
-    """(F, 2C) gate inputs of the mapping images at the working resolution (no augmentation), over the
-    cells with at least ``min_cell_std`` of texture, as the localizer computes them."""
+def image_embeddings(encoder: Encoder, frames: list[Frame], short_side: int, min_cell_std: float = 0.0,
+                     words_WC: torch.Tensor | None = None) -> torch.Tensor:
+    """(F, D) gate inputs (``embed`` with ``words_WC``) of the mapping images at the working resolution (no
+    augmentation), over the cells with at least ``min_cell_std`` of texture, as the localizer computes them."""
     out = []
     with Progress("gate embeddings", len(frames)) as bar:
         for i, f in enumerate(frames):
             image, _ = load_frame_image(f, short_side)
             keep_N = textured_cells(image, encoder.cell_offset_px, min_cell_std).reshape(-1)
-            out.append(embed(encoder(to_tensor(image)[None])[0], keep_N))
+            out.append(embed(encoder(to_tensor(image)[None])[0], keep_N, words_WC))
             bar.update_to(i + 1)
     return torch.stack(out)
 
@@ -78,13 +86,16 @@ def rows_per_view(buf: TrainingBuffer) -> list[torch.Tensor]:
 
 
 @torch.no_grad()
-def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """(V', 2C) gate inputs of the augmented views with at least ``MIN_EMBED_CELLS`` cells (their cells are
-    the ones the localizer would keep in that image) and the indices of those views (V',)."""
+def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor],
+                    words_WC: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V', D) gate inputs (``embed`` with ``words_WC``) of the augmented views with at least
+    ``MIN_EMBED_CELLS`` cells (their cells are the ones the localizer would keep in that image) and the
+    indices of those views (V',)."""
     ok_V = torch.tensor([len(r) >= MIN_EMBED_CELLS for r in rows_V], dtype=torch.bool)
     idx = torch.nonzero(ok_V).squeeze(1)
-    emb = [embed(buf.feats_NC[rows_V[v]].float().T) for v in idx.tolist()]
-    return (torch.stack(emb) if emb else torch.zeros(0, 2 * buf.feats_NC.shape[1])), idx
+    emb = [embed(buf.feats_NC[rows_V[v]].float().T, None, words_WC) for v in idx.tolist()]
+    C = buf.feats_NC.shape[1]
+    return (torch.stack(emb) if emb else torch.zeros(0, len(words_WC) * C if words_WC is not None else 2 * C)), idx
 
 
 #: The targets compare how well each expert explains an image: reprojection only, no depth prior (a
@@ -123,7 +134,7 @@ def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[t
     return out
 
 
-def train_gate(gate: Gate, emb_F2C: torch.Tensor, target_F: torch.Tensor, cfg: GateTrainConfig,
+def train_gate(gate: Gate, emb_FD: torch.Tensor, target_F: torch.Tensor, cfg: GateTrainConfig,
                balancer: Balancer, tau: float) -> list[dict]:
     """Returns the log: ``[{"it", "loss", "acc", "usage", "bias"}]`` every 50 iterations."""
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -131,8 +142,8 @@ def train_gate(gate: Gate, emb_F2C: torch.Tensor, target_F: torch.Tensor, cfg: G
     hist = []
     gate.train()
     for it in range(cfg.iterations):
-        idx = torch.randint(len(emb_F2C), (min(cfg.batch, len(emb_F2C)),), generator=gen)
-        z = gate(emb_F2C[idx])
+        idx = torch.randint(len(emb_FD), (min(cfg.batch, len(emb_FD)),), generator=gen)
+        z = gate(emb_FD[idx])
         loss = F.cross_entropy(z, target_F[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -140,7 +151,7 @@ def train_gate(gate: Gate, emb_F2C: torch.Tensor, target_F: torch.Tensor, cfg: G
         balancer.update(gumbel_weights(z.detach(), gate.bias_K, tau, gen))
         if it % 50 == 0 or it == cfg.iterations - 1:
             with torch.no_grad():
-                k = (gate(emb_F2C) + gate.bias_K).argmax(dim=1)
+                k = (gate(emb_FD) + gate.bias_K).argmax(dim=1)
             hist.append({"it": it, "loss": loss.item(), "acc": (k == target_F).float().mean().item(), **balancer.state()})
     gate.eval()
     log.info("gate: target accuracy %.1f%% (training images), usage %s, bias %s", 100 * hist[-1]["acc"],

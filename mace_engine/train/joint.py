@@ -50,7 +50,7 @@ def mixture_weights(alpha_BK: torch.Tensor, hard: bool) -> torch.Tensor:
     return one_hot - alpha_BK.detach() + alpha_BK
 
 
-def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_F2C: torch.Tensor,
+def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_FD: torch.Tensor,
                 rows_F: list[torch.Tensor], cfg: JointConfig, balancer: Balancer, tau: float) -> list[dict]:
     gen = torch.Generator().manual_seed(cfg.seed)
     params = [{"params": [p for e in experts for p in e.parameters()], "lr": cfg.lr_experts},
@@ -67,7 +67,7 @@ def train_joint(gate: Gate, experts: list[ExpertHead], buf: TrainingBuffer, emb_
         for it in range(cfg.iterations):
             img = frames_ok[torch.randint(len(frames_ok), (cfg.images,), generator=gen)]
             rows = torch.cat([rows_F[i][torch.randint(len(rows_F[i]), (cfg.cells,), generator=gen)] for i in img.tolist()])
-            alpha_BK = gumbel_weights(gate(emb_F2C[img]), gate.bias_K, tau, gen)
+            alpha_BK = gumbel_weights(gate(emb_FD[img]), gate.bias_K, tau, gen)
             alpha_NK = mixture_weights(alpha_BK, cfg.hard).repeat_interleave(cfg.cells, dim=0)
             feats = buf.feats_NC[rows].float()
             if std_C is not None:

@@ -24,6 +24,7 @@ from mace_engine.model.head import ExpertHead, HeadConfig
 from mace_engine.model.kmeans import kmeans
 from mace_engine.model.landmarks import Landmarks
 from mace_engine.model.mapfile import SceneMap, save_map
+from mace_engine.model.visual_words import visual_words
 from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
 from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer, load_images
@@ -197,10 +198,11 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     per_expert = max(1, round((1 - cfg.joint_fraction) * cfg.train.iterations / K))
     heads = [_train_expert(encoder, buf, positions, members[k], cfg, per_expert, stats, k) for k in range(K)]
     t = time.perf_counter()
-    emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std)
+    words_WC = visual_words(buf.feats_NC, cfg.gate.words, cfg.seed) if cfg.gate.words else None
+    emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std, words_WC)
     rows_F = rows_per_frame(buf, len(frames))
-    gate_data = _GateData(heads, buf, emb, rows_F, cfg.gate, cfg.train.bf16)
-    gate, balancer, gate_hist = _fit_gate(gate_data.emb, gate_data.targets(cfg.seed), K, cfg, cfg.seed)
+    gate_data = _GateData(heads, buf, emb, rows_F, cfg.gate, cfg.train.bf16, words_WC)
+    gate, balancer, gate_hist = _fit_gate(gate_data, gate_data.targets(cfg.seed), K, cfg, cfg.seed)
     stats["gate_s"] = time.perf_counter() - t
     t = time.perf_counter()
     joint_its = max(0, round(cfg.joint_fraction * cfg.train.iterations / K))
@@ -216,7 +218,7 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     # 85.8 % (72.5 % localized).
     t = time.perf_counter()
     target = gate_data.targets(cfg.seed + 1)
-    gate, _, final_hist = _fit_gate(gate_data.emb, target, K, cfg, cfg.seed + 1)
+    gate, _, final_hist = _fit_gate(gate_data, target, K, cfg, cfg.seed + 1)
     target = target[:len(frames)]  # the mapping images' own targets, for the stats and the map
     stats["gate_refit_s"] = time.perf_counter() - t
     routed, conf = gate.route(emb)
@@ -232,26 +234,28 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     return heads, gate_info, routed.numpy()
 
 
-def _fit_gate(emb_S2C: torch.Tensor, target_S: torch.Tensor, K: int, cfg: MapConfig, seed: int):
-    """A new gate and ALF-LB state, trained toward ``target_S`` with the experts frozen: (gate, balancer, log)."""
-    gate = Gate(GateConfig(channels=emb_S2C.shape[1] // 2, experts=K))
+def _fit_gate(data: "_GateData", target_S: torch.Tensor, K: int, cfg: MapConfig, seed: int):
+    """A new gate (on ``data``'s visual words) and ALF-LB state, trained toward ``target_S`` with the experts
+    frozen: (gate, balancer, log)."""
+    gate = Gate(GateConfig(channels=data.buf.feats_NC.shape[1], experts=K, words=cfg.gate.words), data.words_WC)
     balancer = Balancer(gate.bias_K, cfg.balance)
-    hist = train_gate(gate, emb_S2C, target_S, replace(cfg.gate, seed=seed), balancer, cfg.balance.tau)
+    hist = train_gate(gate, data.emb, target_S, replace(cfg.gate, seed=seed), balancer, cfg.balance.tau)
     return gate, balancer, hist
 
 
 class _GateData:
     """The gate's training samples: the mapping images, then (``GateTrainConfig.augmented_views``) the
-    buffer's augmented views; targets from the experts as they are when ``targets`` is called."""
+    buffer's augmented views, embedded on ``words_WC`` (None: mean/std); targets from the experts as they are
+    when ``targets`` is called."""
 
-    def __init__(self, heads, buf: TrainingBuffer, emb_F2C: torch.Tensor, rows_F: list, cfg: GateTrainConfig,
-                 bf16: bool | None):
+    def __init__(self, heads, buf: TrainingBuffer, emb_FD: torch.Tensor, rows_F: list, cfg: GateTrainConfig,
+                 bf16: bool | None, words_WC: torch.Tensor | None):
         self.heads, self.buf, self.cfg, self.bf16, self.rows = heads, buf, cfg, bf16, list(rows_F)
-        self.emb = emb_F2C
+        self.emb, self.words_WC = emb_FD, words_WC
         if cfg.augmented_views:
             rows_V = rows_per_view(buf)
-            emb_V, idx = view_embeddings(buf, rows_V)
-            self.emb = torch.cat([emb_F2C, emb_V])
+            emb_V, idx = view_embeddings(buf, rows_V, words_WC)
+            self.emb = torch.cat([emb_FD, emb_V])
             self.rows += [rows_V[v] for v in idx.tolist()]
 
     def targets(self, seed: int) -> torch.Tensor:

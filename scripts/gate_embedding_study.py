@@ -1,0 +1,162 @@
+"""Which image embedding should the gate route on? Offline, on a K-expert map with landmarks: every test
+query is localized by every expert once *with the keypoint refinement* (what decides a query now), then
+gates on several embeddings of the same frozen encoder features, trained on the same mapping images and
+augmented views toward the same targets, are scored on those results.
+
+    .venv/bin/python scripts/gate_embedding_study.py MAP.mace DATA [--buffer-cells 500000] [--words 32,64]
+        [--seeds 3] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
+
+Embeddings: ``meanstd`` (the map's: per-channel mean and std of the textured cells), ``bow-W`` (soft
+histogram of the cells over W visual words, the engine's spherical k-means of the buffer's features;
+Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTrainConfig.words`` = W), ``meanstd+bow-W``; and ``knn``
+(no network: the target of the nearest mapping image or view by cosine of the meanstd embedding).
+One line per gate: % of queries routed to an expert that localizes them, % within 25 cm / 2 deg, median
+cm / deg (inf for not localized), agreement with Poker's choice.
+"""
+import argparse
+import logging
+import os
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from mace_engine.data import load_capture
+from mace_engine.data.images import load_frame_image
+from mace_engine.encoders import encoder_from_info
+from mace_engine.encoders.texture import textured_cells
+from mace_engine.localize.localizer import Localizer
+from mace_engine.localize.metrics import pose_errors
+from mace_engine.model.gate import Gate, GateConfig, gate_from_state_dict, embed
+from mace_engine.model.mapfile import load_map
+from mace_engine.model.visual_words import visual_words, vlad
+from mace_engine.train.augment import AugmentConfig
+from mace_engine.train.balance import Balancer, BalanceConfig
+from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
+from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, rows_per_frame, rows_per_view,
+                                             train_gate)
+
+ap = argparse.ArgumentParser()
+ap.add_argument("map")
+ap.add_argument("data")
+ap.add_argument("--buffer-cells", type=int, default=500000)
+ap.add_argument("--words", default="32,64")
+ap.add_argument("--seeds", type=int, default=3)
+ap.add_argument("--kinds", default="meanstd,bow,vlad,meanstd+bow")
+ap.add_argument("--cache", default=None, help="per-query, per-expert results: reused when the file exists")
+args = ap.parse_args()
+logging.basicConfig(level=logging.WARNING)
+torch.set_grad_enabled(False)
+
+m = load_map(args.map)
+enc = encoder_from_info(m.encoder, None)
+cap = load_capture(args.data)
+frames, tests = cap.split("train"), cap.split("test")
+K, Q = len(m.experts), len(tests)
+loc = Localizer(m, enc)
+min_std = float(m.config["map"]["buffer"]["min_cell_std"])
+
+
+def cell_feats(img):
+    """(N, C) float32 features of the textured cells, as the localizer keeps them."""
+    feats = enc(to_tensor(img)[None])[0]
+    keep = textured_cells(img, enc.cell_offset_px, min_std).reshape(-1)
+    f = feats.reshape(feats.shape[0], -1).float()
+    return feats, (f[:, keep] if int(keep.sum()) >= 8 else f).T.contiguous()
+
+
+# 1. every query x every expert, refined
+t0 = time.time()
+qfeat = []
+if args.cache and os.path.exists(args.cache):
+    z = np.load(args.cache)
+    te, re, inl = z["te"], z["re"], z["inl"]
+    for f in tests:
+        qfeat.append(cell_feats(load_frame_image(f, m.short_side)[0])[1])
+else:
+    te, re, inl = np.full((Q, K), np.inf), np.full((Q, K), np.inf), np.zeros((Q, K))
+    for i, f in enumerate(tests):
+        img, Kq = load_frame_image(f, m.short_side)
+        feats, fq = cell_feats(img)
+        qfeat.append(fq)
+        cells = loc.cells(img, *feats.shape[1:])
+        loc._kps = None
+        for k in range(K):
+            r = loc.solve(img, Kq, feats, k, cells=cells)
+            inl[i, k] = r.inliers
+            r, _ = loc._refined(img, Kq, r)
+            if r.localized:
+                te[i, k], re[i, k] = pose_errors(f.c2w_44, r.c2w_44)
+    if args.cache:
+        np.savez(args.cache, te=te, re=re, inl=inl)
+print(f"queries x experts: {time.time() - t0:.0f} s", flush=True)
+ok_QK = (te < 0.25) & (re < 2.0)
+poker = inl.argmax(1)
+
+
+def score(name, k_Q):
+    a = np.arange(Q)
+    t, r = te[a, k_Q], re[a, k_Q]
+    print(f"{name:34s} loc {100 * np.mean(np.isfinite(t)):5.1f}%  25cm/2deg {100 * np.mean(ok_QK[a, k_Q]):5.1f}%  "
+          f"median {100 * np.median(t):5.2f} cm / {np.median(r):.3f} deg  agree-Poker {100 * np.mean(k_Q == poker):5.1f}%  "
+          f"usage {np.bincount(k_Q, minlength=K).tolist()}", flush=True)
+    return float(np.mean(ok_QK[a, k_Q]))
+
+
+print(f"some expert within 25 cm / 2 deg: {100 * ok_QK.any(1).mean():.1f}%")
+score("Poker (most inliers)", poker)
+score("map's gate", gate_from_state_dict(m.gate["state_dict"]).route(torch.stack([embed(f.T) for f in qfeat]))[0].numpy())
+
+# 2. training samples: the mapping images and the buffer's augmented views, targets as build_map makes them
+bcfg = m.config["map"]["buffer"]
+bcfg = replace(BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])}), size=args.buffer_cells)
+t0 = time.time()
+buf = build_buffer(enc, frames, bcfg, seed=m.config["map"]["seed"])
+gcfg = GateTrainConfig()
+rows_F, rows_V = rows_per_frame(buf, len(frames)), rows_per_view(buf)
+rows_V = [r for r in rows_V if len(r) >= 8]
+tF = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0).argmin(1)
+tV = expert_losses(m.experts, buf, rows_V, gcfg.target_clamp_px, gcfg.cells_per_image, 0).argmin(1)
+ffeat = [cell_feats(load_frame_image(f, m.short_side)[0])[1] for f in frames]
+vfeat = [buf.feats_NC[r].float() for r in rows_V]
+train_feats, T = ffeat + vfeat, torch.cat([tF, tV])
+print(f"training samples: {len(ffeat)} images + {len(vfeat)} views, {time.time() - t0:.0f} s", flush=True)
+
+
+def bow(f_NC, words_WC, temp=0.05):
+    a = torch.softmax(F.normalize(f_NC, dim=1) @ words_WC.T / temp, dim=1)
+    return a.mean(0).sqrt()
+
+
+def meanstd(f_NC):
+    return torch.cat([f_NC.mean(0), f_NC.std(0)])
+
+
+def fit(E, T, seed):
+    torch.manual_seed(seed)
+    D = E.shape[1] + E.shape[1] % 2
+    E = F.pad(E, (0, D - E.shape[1]))
+    g = Gate(GateConfig(channels=D // 2, experts=K))
+    with torch.enable_grad():
+        train_gate(g, E, T, replace(gcfg, seed=seed), Balancer(g.bias_K, BalanceConfig()), 1.0)
+    return lambda Eq: g.route(F.pad(Eq, (0, D - Eq.shape[1])))[0].numpy()
+
+
+embeddings = {"meanstd": meanstd}
+for W in [int(w) for w in args.words.split(",")]:
+    words = visual_words(buf.feats_NC, W, seed=0)  # the engine's codebook and VLAD
+    embeddings[f"bow-{W}"] = lambda f, w=words: bow(f, w)
+    embeddings[f"vlad-{W}"] = lambda f, w=words: vlad(f, w)
+    embeddings[f"meanstd+bow-{W}"] = lambda f, w=words: torch.cat([meanstd(f), bow(f, w)])
+kinds = args.kinds.split(",")
+for name, fn in embeddings.items():
+    if name.rsplit("-", 1)[0] not in kinds:
+        continue
+    E, Eq = torch.stack([fn(f) for f in train_feats]), torch.stack([fn(f) for f in qfeat])
+    shares = [score(f"{name} seed {s}", fit(E, T, s)(Eq)) for s in range(args.seeds)]
+    print(f"== {name}: mean within 25 cm / 2 deg {100 * np.mean(shares):.1f}%", flush=True)
+    if name == "meanstd":
+        sim = F.normalize(Eq, dim=1) @ F.normalize(E, dim=1).T
+        score("knn (meanstd, cosine)", T[sim.argmax(1)].numpy())
