@@ -249,6 +249,17 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert f"VLAD on {GateTrainConfig().words} visual words" in mace("info", k2_map).stdout
 
 
+def test_a_map_whose_codebook_does_not_fit_its_gate_is_a_clear_error(k2_map, tmp_path):
+    from mace_engine.errors import MaceError
+    from mace_engine.model.mapfile import load_map
+
+    d = torch.load(k2_map, weights_only=True)
+    d["gate"]["state_dict"]["words_WC"] = d["gate"]["state_dict"]["words_WC"][:4]  # fc1 still takes 32 words
+    torch.save(d, tmp_path / "bad.mace")
+    with pytest.raises(MaceError, match="bad.mace: gate weights do not describe a gate"):
+        load_map(tmp_path / "bad.mace")
+
+
 def test_gate_words_option_reaches_the_config_and_rejects_negatives(tiny_scene, tmp_path):
     import argparse
 

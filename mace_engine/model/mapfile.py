@@ -18,6 +18,7 @@ import torch
 
 from mace_engine.atomic import atomic_file
 from mace_engine.errors import MaceError
+from mace_engine.model.gate import gate_from_state_dict
 from mace_engine.model.head import ExpertHead, head_from_state_dict
 from mace_engine.model.landmarks import Landmarks
 
@@ -68,6 +69,11 @@ def load_map(path: Path) -> SceneMap:
         experts = [head_from_state_dict({k: v.float() for k, v in sd.items()}) for sd in d["experts"]]
     except (KeyError, RuntimeError, ValueError) as e:
         raise MaceError(f"{path}: expert weights do not describe a head ({e})") from None
+    if d.get("gate") is not None:  # checked here, so a bad gate is the file's error, not a crash when localizing
+        try:
+            gate_from_state_dict(d["gate"]["state_dict"])
+        except (KeyError, TypeError, RuntimeError, ValueError) as e:
+            raise MaceError(f"{path}: gate weights do not describe a gate ({str(e).splitlines()[0][:160]})") from None
     landmarks = None
     if d.get("landmarks") is not None:
         try:
