@@ -4,12 +4,14 @@ gates on several embeddings of the same frozen encoder features, trained on the 
 augmented views toward the same targets, are scored on those results.
 
     .venv/bin/python scripts/gate_embedding_study.py MAP.mace DATA [--buffer-cells 500000] [--words 32,64]
-        [--seeds 3] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
+        [--seeds 3] [--ensemble N] [--map-words] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
 
 Embeddings: ``meanstd`` (the map's: per-channel mean and std of the textured cells), ``bow-W`` (soft
 histogram of the cells over W visual words, the engine's spherical k-means of the buffer's features;
 Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTrainConfig.words`` = W), ``meanstd+bow-W``; and ``knn``
 (no network: the target of the nearest mapping image or view by cosine of the meanstd embedding).
+``--ensemble N``: also the gates of each N consecutive seeds together (mean of their probabilities);
+``--map-words``: VLAD on the map's own codebook instead of one from this script's buffer.
 One line per gate: % of queries routed to an expert that localizes them, % within 25 cm / 2 deg, median
 cm / deg (inf for not localized), agreement with Poker's choice.
 """
@@ -29,7 +31,7 @@ from mace_engine.encoders import encoder_from_info
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.metrics import pose_errors
-from mace_engine.model.gate import Gate, GateConfig, gate_from_state_dict, embed
+from mace_engine.model.gate import Gate, GateConfig, gate_from_state_dict
 from mace_engine.model.mapfile import load_map
 from mace_engine.model.visual_words import visual_words, vlad
 from mace_engine.train.augment import AugmentConfig
@@ -45,6 +47,8 @@ ap.add_argument("--buffer-cells", type=int, default=500000)
 ap.add_argument("--words", default="32,64")
 ap.add_argument("--seeds", type=int, default=3)
 ap.add_argument("--kinds", default="meanstd,bow,vlad,meanstd+bow")
+ap.add_argument("--map-words", action="store_true", help="VLAD on the map's own words where W matches")
+ap.add_argument("--ensemble", type=int, default=0, help="also score the mean probability of each N seeds' gates")
 ap.add_argument("--cache", default=None, help="per-query, per-expert results: reused when the file exists")
 args = ap.parse_args()
 logging.basicConfig(level=logging.WARNING)
@@ -107,7 +111,8 @@ def score(name, k_Q):
 
 print(f"some expert within 25 cm / 2 deg: {100 * ok_QK.any(1).mean():.1f}%")
 score("Poker (most inliers)", poker)
-score("map's gate", gate_from_state_dict(m.gate["state_dict"]).route(torch.stack([embed(f.T) for f in qfeat]))[0].numpy())
+map_gate = gate_from_state_dict(m.gate["state_dict"])  # on its own embedding (mean/std or VLAD)
+score("map's gate", map_gate.route(torch.stack([map_gate.embed(f.T) for f in qfeat]))[0].numpy())
 
 # 2. training samples: the mapping images and the buffer's augmented views, targets as build_map makes them
 bcfg = m.config["map"]["buffer"]
@@ -141,12 +146,14 @@ def fit(E, T, seed):
     g = Gate(GateConfig(channels=D // 2, experts=K))
     with torch.enable_grad():
         train_gate(g, E, T, replace(gcfg, seed=seed), Balancer(g.bias_K, BalanceConfig()), 1.0)
-    return lambda Eq: g.route(F.pad(Eq, (0, D - Eq.shape[1])))[0].numpy()
+    return lambda Eq: g.probs(F.pad(Eq, (0, D - Eq.shape[1]))).numpy()  # (Q, K) softmax of z + b
 
 
 embeddings = {"meanstd": meanstd}
 for W in [int(w) for w in args.words.split(",")]:
     words = visual_words(buf.feats_NC, W, seed=0)  # the engine's codebook and VLAD
+    if args.map_words and map_gate.words_WC is not None and len(map_gate.words_WC) == W:
+        words = map_gate.words_WC  # the map's own codebook (from its mapping buffer)
     embeddings[f"bow-{W}"] = lambda f, w=words: bow(f, w)
     embeddings[f"vlad-{W}"] = lambda f, w=words: vlad(f, w)
     embeddings[f"meanstd+bow-{W}"] = lambda f, w=words: torch.cat([meanstd(f), bow(f, w)])
@@ -155,8 +162,13 @@ for name, fn in embeddings.items():
     if name.rsplit("-", 1)[0] not in kinds:
         continue
     E, Eq = torch.stack([fn(f) for f in train_feats]), torch.stack([fn(f) for f in qfeat])
-    shares = [score(f"{name} seed {s}", fit(E, T, s)(Eq)) for s in range(args.seeds)]
+    probs = [fit(E, T, s)(Eq) for s in range(args.seeds)]
+    shares = [score(f"{name} seed {s}", p.argmax(1)) for s, p in enumerate(probs)]
     print(f"== {name}: mean within 25 cm / 2 deg {100 * np.mean(shares):.1f}%", flush=True)
+    if args.ensemble > 1:  # the mean probability of consecutive seeds' gates
+        groups = [probs[i:i + args.ensemble] for i in range(0, len(probs) - args.ensemble + 1, args.ensemble)]
+        shares = [score(f"{name} ensemble {i}", np.mean(g, axis=0).argmax(1)) for i, g in enumerate(groups)]
+        print(f"== {name} x{args.ensemble}: mean within 25 cm / 2 deg {100 * np.mean(shares):.1f}%", flush=True)
     if name == "meanstd":
         sim = F.normalize(Eq, dim=1) @ F.normalize(E, dim=1).T
         score("knn (meanstd, cosine)", T[sim.argmax(1)].numpy())
