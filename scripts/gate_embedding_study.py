@@ -11,7 +11,8 @@ histogram of the cells over W visual words, the engine's spherical k-means of th
 Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTrainConfig.words`` = W), ``meanstd+bow-W``; and ``knn``
 (no network: the target of the nearest mapping image or view by cosine of the meanstd embedding).
 ``--ensemble N``: also the gates of each N consecutive seeds together (mean of their probabilities);
-``--map-words``: VLAD on the map's own codebook instead of one from this script's buffer.
+``--map-words``: the map's own codebook (VLAD, BoW and mean/std+BoW alike, where W matches) instead of one
+from this script's buffer.
 One line per gate: % of queries routed to an expert that localizes them, % within 25 cm / 2 deg, median
 cm / deg (inf for not localized), agreement with Poker's choice.
 """
@@ -47,7 +48,7 @@ ap.add_argument("--buffer-cells", type=int, default=500000)
 ap.add_argument("--words", default="32,64")
 ap.add_argument("--seeds", type=int, default=3)
 ap.add_argument("--kinds", default="meanstd,bow,vlad,meanstd+bow")
-ap.add_argument("--map-words", action="store_true", help="VLAD on the map's own words where W matches")
+ap.add_argument("--map-words", action="store_true", help="the map's own words for every W-word embedding (bow, vlad, meanstd+bow) where W matches")
 ap.add_argument("--ensemble", type=int, default=0, help="also score the mean probability of each N seeds' gates")
 ap.add_argument("--cache", default=None, help="per-query, per-expert results: reused when the file exists")
 args = ap.parse_args()

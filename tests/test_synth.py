@@ -50,6 +50,21 @@ def test_default_spec_is_a_large_town_walked_densely():
     assert d.min() > 0.5 and np.median(d) < 4.0
 
 
+def _route_m(spec: dict) -> float:
+    """Length of the first pass's walk (m): the sum of its consecutive camera steps."""
+    cams = np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
+    return float(np.linalg.norm(np.diff(cams[: len(cams) - len(cams) // 2], axis=0), axis=1).sum())
+
+
+def test_large_spec_walks_a_longer_route_as_densely_as_default():
+    default, large = build_spec(PRESETS["default"], 0), build_spec(PRESETS["large"], 0)
+    assert len({d["style"] for d in large["districts"]}) == 6  # 3 x 2 districts, every style once
+    assert 1.7 < _route_m(large) / _route_m(default) < 1.9  # 360 m vs 200 m
+    for spec in (default, large):  # the same spacing, so only the scene's size differs
+        cams = np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
+        assert 0.55 < np.median(np.linalg.norm(np.diff(cams[: len(cams) // 2], axis=0), axis=1)) < 0.65
+
+
 def test_tiny_scene_renders_in_ace_layout(tiny_scene):
     cap = load_capture(tiny_scene)
     spec = json.loads((tiny_scene / "scene.json").read_text())

@@ -47,4 +47,9 @@ PRESETS = {
     # twice, 0.6 m apart.
     "default": Preset("default", blocks=(4, 2), districts=(2, 2), n_map=640, n_query=120,
                       width=320, height=240, samples=10, route_m=200.0, street_m=12.0),
+    # 1.8x the demo's route, for the question the demo cannot answer: does one ACE head still cover it with
+    # the same budget? A 6 x 3 block town in six districts, the first 360 m of the serpentine (a 192 m
+    # street, the 32 m join, 136 m of the next) walked twice, 0.6 m apart like the demo (~50 min to render).
+    "large": Preset("large", blocks=(6, 3), districts=(3, 2), n_map=1200, n_query=120,
+                    width=320, height=240, samples=10, route_m=360.0, street_m=12.0),
 }
