@@ -75,7 +75,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     parser = build_parser()
     knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
              "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3", "--depth-prior", "0",
-             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8"]
+             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "targets"]
     if bench == "localization":  # `bench core` compares its own --centres list
         knobs += ["--decoder-centres", "16"]
     cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
@@ -84,6 +84,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
     assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5
     assert cfg.seed == cfg.train.seed == 3
+    assert cfg.balance.target == "targets" and cfg.balance.enabled and MapConfig().balance.target == "uniform"
     assert cfg.train.loss.depth_prior == 0.0 and MapConfig().train.loss.depth_prior > 0  # 0: ACE's loss
     assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
     default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))

@@ -93,6 +93,32 @@ def test_alf_lb_moves_bias_toward_balance():
             assert torch.all(bias == 0) and share_0 > 0.95
 
 
+
+def test_balance_toward_target_shares_keeps_an_unequal_split():
+    """A router whose images belong 70 / 30 to two experts: balancing toward 1/K drives the soft usage to 50 / 50
+    and moves images to expert 1; balancing toward the targets' shares holds the usage at 70 / 30 and routes
+    more of them to expert 0. A share that is not a distribution, or an unknown target, is refused."""
+    z = torch.cat([torch.tensor([[1.5, 0.0]]).repeat(70, 1), torch.tensor([[0.0, 1.5]]).repeat(30, 1)])
+    z = z + 0.5 * torch.randn(100, 2, generator=torch.Generator().manual_seed(0))
+    share = torch.tensor([0.7, 0.3])
+    usage, routed_0 = {}, {}
+    for target, share_K in (("uniform", None), ("targets", share)):
+        gen = torch.Generator().manual_seed(1)
+        bias = torch.zeros(2)
+        bal = Balancer(bias, BalanceConfig(eta=0.05, target=target), share_K)
+        for _ in range(400):
+            bal.update(gumbel_weights(z, bias, 1.0, gen))
+        usage[target] = bal.usage_K.clone()
+        routed_0[target] = ((z + bias).argmax(dim=1) == 0).float().mean().item()
+    assert torch.allclose(usage["uniform"], torch.tensor([0.5, 0.5]), atol=0.04)
+    assert torch.allclose(usage["targets"], share, atol=0.04)
+    assert routed_0["targets"] >= 0.7 > routed_0["uniform"] + 0.05
+    with pytest.raises(ValueError, match="sum to 1"):
+        Balancer(torch.zeros(2), BalanceConfig(), torch.tensor([0.7, 0.7]))
+    with pytest.raises(ValueError, match="balance target"):
+        BalanceConfig(target="equal")
+
+
 def test_hard_mixture_runs_one_expert_and_trains_the_gate():
     from mace_engine.train.joint import mixture_weights
 

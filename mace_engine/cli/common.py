@@ -26,6 +26,7 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
     Defaults are ``MapConfig()``'s; ``--short-side`` and ``--feature-noise`` default to None (chosen from the
     capture when the map is built)."""
     from mace_engine.precision import PRECISIONS
+    from mace_engine.train.balance import BALANCE_TARGETS
     from mace_engine.train.mapping import MapConfig
 
     d = MapConfig()
@@ -72,6 +73,10 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
                         "of the mapping features); 0 = per-channel mean and std of the cells, the maps before "
                         f"(default {d.gate.words})")
+    p.add_argument("--balance-target", default=d.balance.target, choices=BALANCE_TARGETS,
+                   help="MACE: the expert usage ALF-LB's bias steers toward: uniform (1/K each, ALF-LB's rule) or "
+                        "targets (each expert's share of the gate's training targets: regions of unequal size "
+                        f"keep their share; README \"The large town\"; default {d.balance.target})")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")
@@ -108,4 +113,5 @@ def mapping_config(args: argparse.Namespace):
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
                                decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
-                               gate=dataclasses.replace(d.gate, words=args.gate_words))
+                               gate=dataclasses.replace(d.gate, words=args.gate_words),
+                               balance=dataclasses.replace(d.balance, target=args.balance_target))

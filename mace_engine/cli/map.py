@@ -8,7 +8,6 @@ from pathlib import Path
 from mace_engine.cli.common import add_mapping_options, add_read_options, mapping_config, read_options
 from mace_engine.data import load_capture
 from mace_engine.errors import MaceError
-from mace_engine.train.balance import BalanceConfig
 from mace_engine.train.mapping import MapConfig, build_map
 
 def register(sub) -> None:
@@ -30,8 +29,9 @@ def config_from_args(args: argparse.Namespace) -> MapConfig:
     if args.experts != "auto" and not (args.experts.isdigit() and int(args.experts) >= 1):
         raise MaceError(f"--experts must be a positive integer or auto, got {args.experts!r}")
     experts = 0 if args.experts == "auto" else int(args.experts)
-    return dataclasses.replace(mapping_config(args), encoder=args.encoder, experts=experts,
-                               balance=BalanceConfig(enabled=not args.no_balance))
+    cfg = mapping_config(args)
+    return dataclasses.replace(cfg, encoder=args.encoder, experts=experts,
+                               balance=dataclasses.replace(cfg.balance, enabled=not args.no_balance))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -2,7 +2,11 @@
 
 Routing uses biased logits z + b. Soft weights alpha = Gumbel-softmax(z + b, tau) (differentiable
 selection); usage EMA u <- gamma u + (1 - gamma) mean_batch(alpha); bias b <- b - eta (u - mean(u)).
-An over-used expert's bias falls, an under-used one's rises; no loss term is added."""
+An over-used expert's bias falls, an under-used one's rises; no loss term is added.
+
+``BalanceConfig.target = "targets"`` steers u toward each expert's share of the gate's training targets
+instead of the mean 1/K: MACE's experts own regions of unequal size, and balancing them to equal use moves
+the bias until it, not the image, routes the gate's unsure queries (``Balancer``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,6 +21,16 @@ class BalanceConfig:
     tau: float = 1.0
     gamma: float = 0.9
     eta: float = 0.05
+    #: the usage the bias steers toward: "uniform" (ALF-LB's mean usage, 1/K: interchangeable experts) or
+    #: "targets" (each expert's share of the samples whose target it is; equal shares give ALF-LB's rule).
+    target: str = "uniform"
+
+    def __post_init__(self):
+        if self.target not in BALANCE_TARGETS:
+            raise ValueError(f"balance target must be one of {BALANCE_TARGETS}, got {self.target!r}")
+
+
+BALANCE_TARGETS = ("uniform", "targets")
 
 
 def gumbel_weights(logits_BK: torch.Tensor, bias_K: torch.Tensor, tau: float, generator: torch.Generator) -> torch.Tensor:
@@ -25,18 +39,28 @@ def gumbel_weights(logits_BK: torch.Tensor, bias_K: torch.Tensor, tau: float, ge
 
 
 class Balancer:
-    """Holds the usage EMA and updates the gate's ``bias_K`` in place."""
+    """Holds the usage EMA and updates the gate's ``bias_K`` in place, toward ``share_K`` (the usage each
+    expert should have, summing to 1) when given, else toward the mean usage (ALF-LB).
 
-    def __init__(self, bias_K: torch.Tensor, cfg: BalanceConfig):
+    Why a share: the large town's K = 4 map (regions of 328 / 343 / 244 / 285 frames) ended its gate training
+    with the bias at [-2.4, -2.5, +4.1, +0.8]; at the queries, less sure than the training images, the +4.1
+    sent 42 of 120 to the smallest region's expert: 75.0 % within 25 cm / 2 deg on argmax(z + b), 85.8 % on
+    argmax(z) (``scripts/gate_embedding_study.py`` cache, README "The large town")."""
+
+    def __init__(self, bias_K: torch.Tensor, cfg: BalanceConfig, share_K: torch.Tensor | None = None):
         self.bias_K = bias_K
         self.cfg = cfg
         self.usage_K = torch.full_like(bias_K, 1.0 / bias_K.numel())
+        if share_K is not None and (share_K.shape != bias_K.shape or abs(float(share_K.sum()) - 1) > 1e-4):
+            raise ValueError(f"share_K must be {tuple(bias_K.shape)} and sum to 1, got {share_K.tolist()}")
+        self.share_K = None if share_K is None else share_K.to(bias_K)
 
     @torch.no_grad()
     def update(self, alpha_BK: torch.Tensor) -> None:
         self.usage_K.mul_(self.cfg.gamma).add_((1 - self.cfg.gamma) * alpha_BK.detach().mean(dim=0))
         if self.cfg.enabled:
-            self.bias_K.sub_(self.cfg.eta * (self.usage_K - self.usage_K.mean()))
+            goal = self.usage_K.mean() if self.share_K is None else self.share_K
+            self.bias_K.sub_(self.cfg.eta * (self.usage_K - goal))
 
     def state(self) -> dict:
         return {"usage": self.usage_K.tolist(), "bias": self.bias_K.tolist()}

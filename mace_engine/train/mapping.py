@@ -230,6 +230,7 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
              "usage %s", K, 100 * stats["routing"]["target_accuracy"], 100 * stats["routing"]["cluster_accuracy"],
              stats["routing"]["usage"])
     gate_info = {"state_dict": gate.state_dict(), "balance": cfg.balance.enabled, "tau": cfg.balance.tau,
+                 "balance_target": cfg.balance.target,
                  "history": {"gate": gate_hist, "joint": joint_hist, "final_gate": final_hist}, "targets": target.tolist()}
     return heads, gate_info, routed.numpy()
 
@@ -238,7 +239,10 @@ def _fit_gate(data: "_GateData", target_S: torch.Tensor, K: int, cfg: MapConfig,
     """A new gate (on ``data``'s visual words) and ALF-LB state, trained toward ``target_S`` with the experts
     frozen: (gate, balancer, log)."""
     gate = Gate(GateConfig(channels=data.buf.feats_NC.shape[1], experts=K, words=cfg.gate.words), data.words_WC)
-    balancer = Balancer(gate.bias_K, cfg.balance)
+    share_K = None
+    if cfg.balance.target == "targets":
+        share_K = torch.bincount(target_S, minlength=K).float() / len(target_S)
+    balancer = Balancer(gate.bias_K, cfg.balance, share_K)
     hist = train_gate(gate, data.emb, target_S, replace(cfg.gate, seed=seed), balancer, cfg.balance.tau)
     return gate, balancer, hist
 
