@@ -13,6 +13,7 @@ Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTr
 ``--ensemble N``: also the gates of each N consecutive seeds together (mean of their probabilities);
 ``--map-words``: the map's own codebook (VLAD, BoW and mean/std+BoW alike, where W matches) instead of one
 from this script's buffer.
+The map's own gate is also scored with its ALF-LB bias halved and removed (argmax of z + s b, s = 0.5, 0).
 One line per gate: % of queries routed to an expert that localizes them, % within 25 cm / 2 deg, median
 cm / deg (inf for not localized), agreement with Poker's choice.
 """
@@ -113,7 +114,10 @@ def score(name, k_Q):
 print(f"some expert within 25 cm / 2 deg: {100 * ok_QK.any(1).mean():.1f}%")
 score("Poker (most inliers)", poker)
 map_gate = gate_from_state_dict(m.gate["state_dict"])  # on its own embedding (mean/std or VLAD)
-score("map's gate", map_gate.route(torch.stack([map_gate.embed(f.T) for f in qfeat]))[0].numpy())
+map_z = map_gate(torch.stack([map_gate.embed(f.T) for f in qfeat]))
+print(f"map's gate bias {[round(float(b), 2) for b in map_gate.bias_K]}")
+for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (README, "The large town")
+    score("map's gate" + ("" if s == 1 else f", z + {s:g} b"), (map_z + s * map_gate.bias_K).argmax(1).numpy())
 
 # 2. training samples: the mapping images and the buffer's augmented views, targets as build_map makes them
 bcfg = m.config["map"]["buffer"]
