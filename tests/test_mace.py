@@ -93,7 +93,6 @@ def test_alf_lb_moves_bias_toward_balance():
             assert torch.all(bias == 0) and share_0 > 0.95
 
 
-
 def test_balance_toward_target_shares_keeps_an_unequal_split():
     """A router whose images belong 70 / 30 to two experts: balancing toward 1/K drives the soft usage to 50 / 50
     and moves images to expert 1; balancing toward the targets' shares holds the usage at 70 / 30 and routes

@@ -30,7 +30,7 @@ def test_default_spec_is_a_large_town_walked_densely():
     assert 200 <= len(train) and 50 <= len(test) and (spec["width"], spec["height"]) == (320, 240)
     # The 200 m route passes three of the four districts: each of those has mapping cameras within 10 m
     # of one of its blocks (the fourth is scenery).
-    cams = np.array([np.array(f["c2w"])[:2, 3] for f in train])
+    cams = _map_cams_xy(spec)
     walked = 0
     for d in spec["districts"]:
         near = False
@@ -50,9 +50,14 @@ def test_default_spec_is_a_large_town_walked_densely():
     assert d.min() > 0.5 and np.median(d) < 4.0
 
 
+def _map_cams_xy(spec: dict) -> np.ndarray:
+    """(F, 2) ground-plane positions (m) of the mapping cameras, first pass then second."""
+    return np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
+
+
 def _route_m(spec: dict) -> float:
     """Length of the first pass's walk (m): the sum of its consecutive camera steps."""
-    cams = np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
+    cams = _map_cams_xy(spec)
     return float(np.linalg.norm(np.diff(cams[: len(cams) - len(cams) // 2], axis=0), axis=1).sum())
 
 
@@ -61,7 +66,7 @@ def test_large_spec_walks_a_longer_route_as_densely_as_default():
     assert len({d["style"] for d in large["districts"]}) == 6  # 3 x 2 districts, every style once
     assert 1.7 < _route_m(large) / _route_m(default) < 1.9  # 360 m vs 200 m
     for spec in (default, large):  # the same spacing, so only the scene's size differs
-        cams = np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
+        cams = _map_cams_xy(spec)
         assert 0.55 < np.median(np.linalg.norm(np.diff(cams[: len(cams) // 2], axis=0), axis=1)) < 0.65
 
 

@@ -15,6 +15,9 @@ import torch
 import torch.nn.functional as F
 
 
+BALANCE_TARGETS = ("uniform", "targets")
+
+
 @dataclass(frozen=True)
 class BalanceConfig:
     enabled: bool = True
@@ -28,9 +31,6 @@ class BalanceConfig:
     def __post_init__(self):
         if self.target not in BALANCE_TARGETS:
             raise ValueError(f"balance target must be one of {BALANCE_TARGETS}, got {self.target!r}")
-
-
-BALANCE_TARGETS = ("uniform", "targets")
 
 
 def gumbel_weights(logits_BK: torch.Tensor, bias_K: torch.Tensor, tau: float, generator: torch.Generator) -> torch.Tensor:
