@@ -125,6 +125,8 @@ bcfg = replace(BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"
 t0 = time.time()
 buf = build_buffer(enc, frames, bcfg, seed=m.config["map"]["seed"])
 gcfg = GateTrainConfig()
+# fresh gates balance as the map's did (maps before session 31 record no target: ALF-LB's uniform rule)
+balance = BalanceConfig(target=m.gate.get("balance_target", "uniform"))
 rows_F, rows_V = rows_per_frame(buf, len(frames)), rows_per_view(buf)
 rows_V = [r for r in rows_V if len(r) >= 8]
 tF = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0).argmin(1)
@@ -150,7 +152,7 @@ def fit(E, T, seed):
     E = F.pad(E, (0, D - E.shape[1]))
     g = Gate(GateConfig(channels=D // 2, experts=K))
     with torch.enable_grad():
-        train_gate(g, E, T, replace(gcfg, seed=seed), Balancer(g.bias_K, BalanceConfig()), 1.0)
+        train_gate(g, E, T, replace(gcfg, seed=seed), Balancer.toward(g.bias_K, balance, T), 1.0)
     return lambda Eq: g.probs(F.pad(Eq, (0, D - Eq.shape[1]))).numpy()  # (Q, K) softmax of z + b
 
 

@@ -75,7 +75,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     parser = build_parser()
     knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
              "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3", "--depth-prior", "0",
-             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "targets"]
+             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "uniform"]
     if bench == "localization":  # `bench core` compares its own --centres list
         knobs += ["--decoder-centres", "16"]
     cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
@@ -84,7 +84,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
     assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5
     assert cfg.seed == cfg.train.seed == 3
-    assert cfg.balance.target == "targets" and cfg.balance.enabled and MapConfig().balance.target == "uniform"
+    assert cfg.balance.target == "uniform" and cfg.balance.enabled and MapConfig().balance.target == "targets"
     assert cfg.train.loss.depth_prior == 0.0 and MapConfig().train.loss.depth_prior > 0  # 0: ACE's loss
     assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
     default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))
@@ -105,3 +105,12 @@ def test_pose_solver_options_reach_the_config():
         assert pnp_config_from_args(p.parse_args([cmd, *extra])) == PnPConfig()
         cfg = pnp_config_from_args(p.parse_args([cmd, *extra, "--refine-threshold", "0", "--threshold", "8"]))
         assert (cfg.refine_px, cfg.reproj_px) == (0.0, 8.0)
+
+
+def test_report_tables_write_large_numbers_in_full():
+    """Three significant digits, but a mapping time of 1002 s stays 1002 (``.3g`` printed 1e+03)."""
+    from mace_engine.bench.report import markdown_table
+
+    table = markdown_table([{"mapping_s": 1002.33, "median_t_cm": 3.7612, "median_r_deg": float("inf"), "experts": 4}],
+                           ["mapping_s", "median_t_cm", "median_r_deg", "experts"])
+    assert table.splitlines()[-1] == "| 1002 | 3.76 | inf | 4 |"

@@ -79,7 +79,7 @@ def test_alf_lb_moves_bias_toward_balance():
     z = torch.tensor([[2.0, 0.0]]).repeat(64, 1) + 0.3 * torch.randn(64, 2, generator=gen)
     for enabled, expect_balanced in ((True, True), (False, False)):
         bias = torch.zeros(2)
-        bal = Balancer(bias, BalanceConfig(enabled=enabled, eta=0.05))
+        bal = Balancer(bias, BalanceConfig(enabled=enabled, eta=0.05, target="uniform"))
         first_usage = None
         for _ in range(300):
             alpha = gumbel_weights(z, bias, 1.0, gen)
@@ -96,15 +96,18 @@ def test_alf_lb_moves_bias_toward_balance():
 def test_balance_toward_target_shares_keeps_an_unequal_split():
     """A router whose images belong 70 / 30 to two experts: balancing toward 1/K drives the soft usage to 50 / 50
     and moves images to expert 1; balancing toward the targets' shares holds the usage at 70 / 30 and routes
-    more of them to expert 0. A share that is not a distribution, or an unknown target, is refused."""
+    more of them to expert 0. ``Balancer.toward`` takes the share from the targets; a share that is not a
+    distribution, a "targets" balancer without one, or an unknown target, is refused."""
     z = torch.cat([torch.tensor([[1.5, 0.0]]).repeat(70, 1), torch.tensor([[0.0, 1.5]]).repeat(30, 1)])
     z = z + 0.5 * torch.randn(100, 2, generator=torch.Generator().manual_seed(0))
     share = torch.tensor([0.7, 0.3])
     usage, routed_0 = {}, {}
-    for target, share_K in (("uniform", None), ("targets", share)):
+    target_S = torch.cat([torch.zeros(70, dtype=torch.long), torch.ones(30, dtype=torch.long)])
+    for target in ("uniform", "targets"):
         gen = torch.Generator().manual_seed(1)
         bias = torch.zeros(2)
-        bal = Balancer(bias, BalanceConfig(eta=0.05, target=target), share_K)
+        bal = Balancer.toward(bias, BalanceConfig(eta=0.05, target=target), target_S)
+        assert (bal.share_K is None) == (target == "uniform")
         for _ in range(400):
             bal.update(gumbel_weights(z, bias, 1.0, gen))
         usage[target] = bal.usage_K.clone()
@@ -112,8 +115,13 @@ def test_balance_toward_target_shares_keeps_an_unequal_split():
     assert torch.allclose(usage["uniform"], torch.tensor([0.5, 0.5]), atol=0.04)
     assert torch.allclose(usage["targets"], share, atol=0.04)
     assert routed_0["targets"] >= 0.7 > routed_0["uniform"] + 0.05
+    assert torch.allclose(bal.share_K, share)
     with pytest.raises(ValueError, match="sum to 1"):
         Balancer(torch.zeros(2), BalanceConfig(), torch.tensor([0.7, 0.7]))
+    with pytest.raises(ValueError, match="needs share_K"):
+        Balancer(torch.zeros(2), BalanceConfig(target="targets"))
+    with pytest.raises(ValueError, match="takes no share_K"):
+        Balancer(torch.zeros(2), BalanceConfig(target="uniform"), share)
     with pytest.raises(ValueError, match="balance target"):
         BalanceConfig(target="equal")
 

@@ -239,10 +239,7 @@ def _fit_gate(data: "_GateData", target_S: torch.Tensor, K: int, cfg: MapConfig,
     """A new gate (on ``data``'s visual words) and ALF-LB state, trained toward ``target_S`` with the experts
     frozen: (gate, balancer, log)."""
     gate = Gate(GateConfig(channels=data.buf.feats_NC.shape[1], experts=K, words=cfg.gate.words), data.words_WC)
-    share_K = None
-    if cfg.balance.target == "targets":
-        share_K = torch.bincount(target_S, minlength=K).float() / len(target_S)
-    balancer = Balancer(gate.bias_K, cfg.balance, share_K)
+    balancer = Balancer.toward(gate.bias_K, cfg.balance, target_S)
     hist = train_gate(gate, data.emb, target_S, replace(cfg.gate, seed=seed), balancer, cfg.balance.tau)
     return gate, balancer, hist
 
