@@ -123,6 +123,9 @@ for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (RE
 bcfg = m.config["map"]["buffer"]
 bcfg = replace(BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])}), size=args.buffer_cells)
 t0 = time.time()
+# the buffer's cell order draws from torch's global generator (the mapping seeds it first): seed it here too, so
+# the study gives the same gates whether or not the queries above were localized in this process
+torch.manual_seed(m.config["map"]["seed"])
 buf = build_buffer(enc, frames, bcfg, seed=m.config["map"]["seed"])
 gcfg = GateTrainConfig()
 # fresh gates balance as the map's did (maps before session 31 record no target: ALF-LB's uniform rule)

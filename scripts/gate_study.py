@@ -84,6 +84,7 @@ bcfg = BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])})
 if args.buffer_cells:
     bcfg = replace(bcfg, size=args.buffer_cells)
 t0 = time.time()
+torch.manual_seed(args.buffer_seed)  # the buffer's cell order draws from torch's global generator
 buf = build_buffer(enc, frames, bcfg, seed=args.buffer_seed)
 print(f"buffer {time.time()-t0:.0f} s, {len(buf.w2c_V34)} views", flush=True)
 emb_F = image_embeddings(enc, frames, m.short_side, bcfg.min_cell_std)
