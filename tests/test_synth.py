@@ -55,19 +55,18 @@ def _map_cams_xy(spec: dict) -> np.ndarray:
     return np.array([np.array(f["c2w"])[:2, 3] for f in spec["frames"] if f["split"] == "train"])
 
 
-def _route_m(spec: dict) -> float:
-    """Length of the first pass's walk (m): the sum of its consecutive camera steps."""
+def _first_pass_steps_m(spec: dict) -> np.ndarray:
+    """(F/2 - 1,) lengths (m) of the consecutive camera steps of the route's first pass."""
     cams = _map_cams_xy(spec)
-    return float(np.linalg.norm(np.diff(cams[: len(cams) - len(cams) // 2], axis=0), axis=1).sum())
+    return np.linalg.norm(np.diff(cams[: len(cams) // 2], axis=0), axis=1)
 
 
 def test_large_spec_walks_a_longer_route_as_densely_as_default():
     default, large = build_spec(PRESETS["default"], 0), build_spec(PRESETS["large"], 0)
     assert len({d["style"] for d in large["districts"]}) == 6  # 3 x 2 districts, every style once
-    assert 1.7 < _route_m(large) / _route_m(default) < 1.9  # 360 m vs 200 m
+    assert 1.7 < _first_pass_steps_m(large).sum() / _first_pass_steps_m(default).sum() < 1.9  # 360 m vs 200 m
     for spec in (default, large):  # the same spacing, so only the scene's size differs
-        cams = _map_cams_xy(spec)
-        assert 0.55 < np.median(np.linalg.norm(np.diff(cams[: len(cams) // 2], axis=0), axis=1)) < 0.65
+        assert 0.55 < np.median(_first_pass_steps_m(spec)) < 0.65
 
 
 def test_tiny_scene_renders_in_ace_layout(tiny_scene):
