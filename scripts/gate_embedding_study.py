@@ -4,12 +4,13 @@ gates on several embeddings of the same frozen encoder features, trained on the 
 augmented views toward the same targets, are scored on those results.
 
     .venv/bin/python scripts/gate_embedding_study.py MAP.mace DATA [--buffer-cells 500000] [--words 32,64]
-        [--seeds 3] [--ensemble N] [--map-words] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
+        [--seeds 3] [--ensemble N] [--knn 1,5] [--knn-dims 256] [--map-words] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
 
 Embeddings: ``meanstd`` (the map's: per-channel mean and std of the textured cells), ``bow-W`` (soft
 histogram of the cells over W visual words, the engine's spherical k-means of the buffer's features;
-Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTrainConfig.words`` = W), ``meanstd+bow-W``; and ``knn``
-(no network: the target of the nearest mapping image or view by cosine of the meanstd embedding).
+Hellinger-normalised), ``vlad-W`` (the engine's VLAD on those words, as ``GateTrainConfig.words`` = W), ``meanstd+bow-W``; and, on
+each of them, ``knn-k`` (``--knn 1,5``; no network: the similarity-weighted vote of the targets of the k mapping images or
+views nearest the query by cosine of that embedding).
 ``--ensemble N``: also the gates of each N consecutive seeds together (mean of their probabilities);
 ``--map-words``: the map's own codebook (VLAD, BoW and mean/std+BoW alike, where W matches) instead of one
 from this script's buffer.
@@ -51,6 +52,8 @@ ap.add_argument("--seeds", type=int, default=3)
 ap.add_argument("--kinds", default="meanstd,bow,vlad,meanstd+bow")
 ap.add_argument("--map-words", action="store_true", help="the map's own words for every W-word embedding (bow, vlad, meanstd+bow) where W matches")
 ap.add_argument("--ensemble", type=int, default=0, help="also score the mean probability of each N seeds' gates")
+ap.add_argument("--knn", default="1", help="comma list of k: also route each query by its k nearest training samples' targets (cosine)")
+ap.add_argument("--knn-dims", default="", help="comma list of d: also the knn routes on a d-dim PCA of the embedding")
 ap.add_argument("--cache", default=None, help="per-query, per-expert results: reused when the file exists")
 args = ap.parse_args()
 logging.basicConfig(level=logging.WARNING)
@@ -102,9 +105,11 @@ ok_QK = (te < 0.25) & (re < 2.0)
 poker = inl.argmax(1)
 
 
-def score(name, k_Q):
+def score(name, k_Q, quiet=False):
     a = np.arange(Q)
     t, r = te[a, k_Q], re[a, k_Q]
+    if quiet:
+        return float(np.mean(ok_QK[a, k_Q]))
     print(f"{name:34s} loc {100 * np.mean(np.isfinite(t)):5.1f}%  25cm/2deg {100 * np.mean(ok_QK[a, k_Q]):5.1f}%  "
           f"median {100 * np.median(t):5.2f} cm / {np.median(r):.3f} deg  agree-Poker {100 * np.mean(k_Q == poker):5.1f}%  "
           f"usage {np.bincount(k_Q, minlength=K).tolist()}", flush=True)
@@ -128,8 +133,7 @@ t0 = time.time()
 torch.manual_seed(m.config["map"]["seed"])
 buf = build_buffer(enc, frames, bcfg, seed=m.config["map"]["seed"])
 gcfg = GateTrainConfig()
-# fresh gates balance as the map's did (maps before session 31 record no target: ALF-LB's uniform rule)
-balance = BalanceConfig(target=m.gate.get("balance_target", "uniform"))
+balance = BalanceConfig.of_gate(m.gate)  # fresh gates balance as the map's did
 rows_F, rows_V = rows_per_frame(buf, len(frames)), rows_per_view(buf)
 rows_V = [r for r in rows_V if len(r) >= 8]
 tF = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0).argmin(1)
@@ -155,7 +159,7 @@ def fit(E, T, seed):
     E = F.pad(E, (0, D - E.shape[1]))
     g = Gate(GateConfig(channels=D // 2, experts=K))
     with torch.enable_grad():
-        train_gate(g, E, T, replace(gcfg, seed=seed), Balancer.toward(g.bias_K, balance, T), 1.0)
+        train_gate(g, E, T, replace(gcfg, seed=seed), Balancer.toward(g.bias_K, balance, T), balance.tau)
     return lambda Eq: g.probs(F.pad(Eq, (0, D - Eq.shape[1]))).numpy()  # (Q, K) softmax of z + b
 
 
@@ -179,6 +183,22 @@ for name, fn in embeddings.items():
         groups = [probs[i:i + args.ensemble] for i in range(0, len(probs) - args.ensemble + 1, args.ensemble)]
         shares = [score(f"{name} ensemble {i}", np.mean(g, axis=0).argmax(1)) for i, g in enumerate(groups)]
         print(f"== {name} x{args.ensemble}: mean within 25 cm / 2 deg {100 * np.mean(shares):.1f}%", flush=True)
-    if name == "meanstd":
-        sim = F.normalize(Eq, dim=1) @ F.normalize(E, dim=1).T
-        score("knn (meanstd, cosine)", T[sim.argmax(1)].numpy())
+    spaces = [("", F.normalize(Eq, dim=1) @ F.normalize(E, dim=1).T)]  # (Q, samples) cosine
+    for d in [int(v) for v in args.knn_dims.split(",") if v]:
+        if d < E.shape[1]:  # PCA of the training samples (what a gate would have to store: samples x d)
+            mu = E.mean(0)
+            _, _, V = torch.linalg.svd(E - mu, full_matrices=False)
+            P = V[:d].T
+            spaces.append((f", pca {d}", F.normalize((Eq - mu) @ P, dim=1) @ F.normalize((E - mu) @ P, dim=1).T))
+    spaces.append((", images only", spaces[0][1][:, :len(ffeat)]))  # the mapping images, not their views
+    for (tag, sim), k in [(sp, k) for sp in spaces for k in [int(v) for v in args.knn.split(",") if v]]:
+        # no network: the targets of the k most similar mapping images / views, each vote weighted by its
+        # similarity (k = 1: the nearest one's target)
+        s_Qk, i_Qk = sim.topk(k, dim=1)
+        votes = torch.zeros(Q, K).scatter_add_(1, T[i_Qk], s_Qk.clamp(min=1e-6))
+        score(f"knn-{k} ({name}{tag}, cosine)", votes.argmax(1).numpy())
+        # the gates' probabilities times the vote's shares (+1 % of a vote, so no expert is ruled out outright)
+        share = (votes / votes.sum(1, keepdim=True)).numpy() + 0.01
+        each = [100 * score("", (p * share).argmax(1), quiet=True) for p in probs]
+        print(f"{'gate x knn-' + str(k) + ' (' + name + tag + ')':34s} within 25 cm / 2 deg per gate seed "
+              f"{[round(v, 1) for v in each]}, mean {np.mean(each):.1f}%", flush=True)

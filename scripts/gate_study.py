@@ -90,8 +90,7 @@ print(f"buffer {time.time()-t0:.0f} s, {len(buf.w2c_V34)} views", flush=True)
 emb_F = image_embeddings(enc, frames, m.short_side, bcfg.min_cell_std)
 rows_F = rows_per_frame(buf, len(frames))
 gcfg = GateTrainConfig()
-# fresh gates balance as the map's did (maps before session 31 record no target: ALF-LB's uniform rule)
-balance = BalanceConfig(target=m.gate.get("balance_target", "uniform"))
+balance = BalanceConfig.of_gate(m.gate)  # fresh gates balance as the map's did
 loss_F = expert_losses(m.experts, buf, rows_F, gcfg.target_clamp_px, gcfg.cells_per_image, 0)
 rows_V = rows_per_view(buf)
 emb_V, idx = view_embeddings(buf, rows_V)
@@ -107,7 +106,7 @@ iterations = [int(v) for v in args.iterations.split(",")]
 def fresh_gate(E, T, its, seed):
     torch.manual_seed(seed)
     g = Gate(GateConfig(channels=E.shape[1] // 2, experts=K))
-    train_gate(g, E, T, replace(gcfg, iterations=its, seed=seed), Balancer.toward(g.bias_K, balance, T), 1.0)
+    train_gate(g, E, T, replace(gcfg, iterations=its, seed=seed), Balancer.toward(g.bias_K, balance, T), balance.tau)
     return g
 
 
@@ -122,5 +121,5 @@ if args.seeds > 1:
     for seed in range(args.seeds if g0.cfg.words == 0 else 0):  # continuing a VLAD gate needs VLAD samples
         g = gate_from_state_dict(m.gate["state_dict"])
         train_gate(g, E, T, replace(gcfg, iterations=gcfg.iterations // 2, seed=seed),
-                   Balancer.toward(g.bias_K, balance, T), 1.0)
+                   Balancer.toward(g.bias_K, balance, T), balance.tau)
         score(f"map's gate + {gcfg.iterations // 2} its, seed {seed}", g.route(qemb)[0].numpy())

@@ -126,6 +126,14 @@ def test_balance_toward_target_shares_keeps_an_unequal_split():
         BalanceConfig(target="equal")
 
 
+def test_balance_config_of_a_maps_gate():
+    """A gate retrained on a map's experts balances as the map's did: off stays off, the target and tau
+    carry over, and a map from before the target was recorded gets ALF-LB's uniform rule."""
+    cfg = BalanceConfig.of_gate({"balance": False, "tau": 0.5, "balance_target": "targets"})
+    assert (cfg.enabled, cfg.tau, cfg.target) == (False, 0.5, "targets")
+    assert BalanceConfig.of_gate({"balance": True, "tau": 1.0}) == BalanceConfig(target="uniform")
+
+
 def test_hard_mixture_runs_one_expert_and_trains_the_gate():
     from mace_engine.train.joint import mixture_weights
 
@@ -168,6 +176,31 @@ def test_gate_on_visual_words_saves_its_codebook_and_old_gates_still_load():
     assert old.cfg.words == 0 and old.words_WC is None and old.embed(feats).shape == (32,)
     with pytest.raises(ValueError, match="codebook"):
         Gate(GateConfig(channels=16, experts=3, words=8), words[:4])
+
+
+def test_gate_memory_votes_for_the_nearest_samples_and_travels_in_the_state_dict():
+    """A gate with a retrieval memory routes an image to the target of its nearest training samples even
+    where its (untrained) MLP would not; where the MLP is sure of an expert the vote does not name, the MLP
+    still decides (the vote's floor). The memory (PCA, fp16) and its k are in the state dict."""
+    gen = torch.Generator().manual_seed(0)
+    centres_KD = 3 * torch.randn(3, 32, generator=gen)
+    target_S = torch.arange(3).repeat_interleave(40)
+    emb_SD = centres_KD[target_S] + 0.5 * torch.randn(120, 32, generator=gen)
+    query_QD, truth_Q = centres_KD.repeat(5, 1) + 0.5 * torch.randn(15, 32, generator=gen), torch.arange(3).repeat(5)
+    g = Gate(GateConfig(channels=16, experts=3, hidden=32))
+    mlp_only = g.route(query_QD)[0]
+    g.remember(emb_SD, target_S, knn=5, dims=8)
+    assert (g.cfg.memory, g.cfg.memory_dims, g.cfg.knn) == (120, 8, 5) and g.memory_MR.dtype == torch.float16
+    assert torch.equal(g.route(query_QD)[0], truth_Q) and not torch.equal(mlp_only, truth_Q)
+    torch.testing.assert_close(g.vote(emb_SD[:1]), torch.tensor([[1.0, 0.0, 0.0]]))
+    assert torch.allclose(g.probs(query_QD).sum(dim=1), torch.ones(15))
+    h = gate_from_state_dict(g.state_dict())
+    assert (h.cfg.memory, h.cfg.memory_dims, h.cfg.knn) == (120, 8, 5)
+    torch.testing.assert_close(h.probs(query_QD), g.probs(query_QD))
+    g.bias_K += torch.tensor([0.0, 0.0, 20.0])  # the MLP (biased) is all but certain of expert 2
+    assert g.route(query_QD[:1])[0].item() == 2
+    with pytest.raises(ValueError, match="knn >= 1"):
+        Gate(GateConfig(channels=16, experts=3)).remember(emb_SD, target_S, knn=0, dims=8)
 
 
 def test_vlad_matches_its_definition_and_the_codebook_is_deterministic():
@@ -276,6 +309,7 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert hist["gate"] and hist["joint"] and "usage" in hist["joint"][-1] and "bias" in hist["joint"][-1]
     # the gate kept is trained afresh after the joint phase: its ALF-LB state starts at zero bias
     assert hist["final_gate"][0]["it"] == 0 and max(abs(b) for b in hist["final_gate"][0]["bias"]) < 0.01
+    assert BalanceConfig.of_gate(m.gate) == BalanceConfig()  # the map records how its gate was balanced
     info = json.loads(mace("info", k2_map, "--json").stdout)
     assert info["experts"] == 2 and info["gate"] is True and info["gate_words"] == GateTrainConfig().words > 0
     assert m.gate["state_dict"]["words_WC"].shape == (GateTrainConfig().words, 64)  # the map holds its codebook
@@ -293,15 +327,20 @@ def test_a_map_whose_codebook_does_not_fit_its_gate_is_a_clear_error(k2_map, tmp
         load_map(tmp_path / "bad.mace")
 
 
-def test_gate_words_option_reaches_the_config_and_rejects_negatives(tiny_scene, tmp_path):
+def test_gate_options_reach_the_config_and_reject_negatives(tiny_scene, tmp_path):
     import argparse
 
     from mace_engine.cli.common import add_mapping_options, mapping_config
+    from mace_engine.errors import MaceError
 
     p = argparse.ArgumentParser()
     add_mapping_options(p)
     assert mapping_config(p.parse_args(["--gate-words", "0"])).gate.words == 0
     assert mapping_config(p.parse_args([])).gate.words == GateTrainConfig().words
+    assert mapping_config(p.parse_args(["--gate-knn", "5"])).gate.knn == 5
+    assert mapping_config(p.parse_args([])).gate.knn == GateTrainConfig().knn
+    with pytest.raises(MaceError, match="--gate-knn must be >= 0"):
+        mapping_config(p.parse_args(["--gate-knn", "-1"]))
     r = subprocess.run([sys.executable, "-m", "mace_engine", "map", str(tiny_scene), "-o", str(tmp_path / "m.mace"),
                         "--experts", "2", "--gate-words", "-1"], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "--gate-words must be >= 0" in r.stderr and not (tmp_path / "m.mace").exists()
@@ -320,6 +359,30 @@ def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):
     assert all(fp["inliers"] >= fg["inliers"] for fg, fp in zip(g["frames"], p["frames"]))
     assert all(f["experts_run"] == 1 and f["routed_expert"] == f["expert"] for f in g["frames"])
     assert all(f["experts_run"] == 2 for f in p["frames"])
+
+
+def test_a_map_whose_gate_has_a_memory_saves_loads_and_localizes(k2_map, tiny_scene, tmp_path):
+    """The k2 map's gate given a memory of its mapping images (as ``build_map`` does with ``--gate-knn``):
+    the map file carries it, ``mace info`` reports it, and ``mace eval`` routes with it, one expert a query."""
+    from mace_engine.data import load_capture
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.model.mapfile import load_map, save_map
+    from mace_engine.train.gate_training import image_embeddings
+
+    m = load_map(k2_map)
+    gate = gate_from_state_dict(m.gate["state_dict"])
+    frames = load_capture(tiny_scene).split("train")
+    min_std = m.config["map"]["buffer"]["min_cell_std"]
+    emb_FD = image_embeddings(encoder_from_info(m.encoder, None), frames, m.short_side, min_std, gate.words_WC)
+    gate.remember(emb_FD, torch.tensor(m.gate["targets"]), knn=3, dims=16)
+    m.gate = {**m.gate, "state_dict": gate.state_dict()}
+    save_map(m, tmp_path / "memory.mace")
+    info = json.loads(mace("info", tmp_path / "memory.mace", "--json").stdout)
+    assert info["gate_memory"] == {"samples": len(frames), "dims": 16, "knn": 3}
+    assert json.loads(mace("info", k2_map, "--json").stdout)["gate_memory"] is None
+    mace("eval", tmp_path / "memory.mace", tiny_scene, "--json", tmp_path / "eval.json")
+    frames_out = json.loads((tmp_path / "eval.json").read_text())["frames"]
+    assert frames_out and all(f["experts_run"] == 1 and 0 < f["gate_confidence"] <= 1 for f in frames_out)
 
 
 def test_fallback_tries_the_runner_up_only_where_the_routed_expert_fails(k2_map, tiny_scene, tmp_path):
@@ -388,6 +451,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
          "--keep-maps", kept)
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
+    assert data["gate_knn"] == 0  # the default gate has no memory
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
     assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "ACE w/o refinement", "MACE w/o refinement",

@@ -40,8 +40,8 @@ FALLBACK: int | None = None
 
 def active_mb(m: SceneMap, experts_run: float) -> float:
     """Weights touched per query: the experts run (fp16, as stored; a mean over the queries where it varies)
-    plus the gate (float32)."""
-    gate = sum(v.numel() * 4 for k, v in m.gate["state_dict"].items() if k != "bias_K") if m.gate else 0
+    plus the gate (its tensors at their own width: float32, a memory in fp16)."""
+    gate = sum(v.numel() * v.element_size() for k, v in m.gate["state_dict"].items() if k != "bias_K") if m.gate else 0
     return (experts_run * m.expert_bytes() + gate) / 1e6
 
 
@@ -168,7 +168,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
-            "width": cfg.width,
+            "width": cfg.width, "gate_knn": _gate_knn(maps),
             "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
@@ -186,6 +186,12 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                       "every row refines its expert's pose on the map's landmarks (localize.refine) unless it says "
                       "'w/o refinement': those are the same maps and routing with the experts' PnP poses only"]
             + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
+
+
+def _gate_knn(maps: dict[str, SceneMap]) -> int:
+    """The MACE map's gate memory: nearest samples voting (0: none, or no MACE map in the run)."""
+    m = maps.get("MACE")
+    return int(m.config["map"]["gate"].get("knn", 0)) if m is not None and m.gate is not None else 0
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -73,6 +73,10 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
                         "of the mapping features); 0 = per-channel mean and std of the cells, the maps before "
                         f"(default {d.gate.words})")
+    p.add_argument("--gate-knn", type=int, default=d.gate.knn, metavar="N",
+                   help="MACE: the gate keeps a memory of its training samples (PCA of their embeddings) and "
+                        "multiplies its probabilities by the vote of the N nearest; 0 = no memory "
+                        f"(default {d.gate.knn})")
     p.add_argument("--balance-target", default=d.balance.target, choices=BALANCE_TARGETS,
                    help="MACE: the expert usage ALF-LB's bias steers toward: targets (each expert's share of the "
                         "gate's training targets: regions of unequal size keep their share; README \"The large "
@@ -107,11 +111,13 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--blocks must be >= 0, got {args.blocks}")
     if args.gate_words < 0:
         raise MaceError(f"--gate-words must be >= 0, got {args.gate_words}")
+    if args.gate_knn < 0:
+        raise MaceError(f"--gate-knn must be >= 0, got {args.gate_knn}")
     centres = getattr(args, "decoder_centres", d.decoder_centres)
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
                                decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
-                               gate=dataclasses.replace(d.gate, words=args.gate_words),
+                               gate=dataclasses.replace(d.gate, words=args.gate_words, knn=args.gate_knn),
                                balance=dataclasses.replace(d.balance, target=args.balance_target))

@@ -59,6 +59,7 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
             "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None,
             "gate_words": int(m.gate["state_dict"]["words_WC"].shape[0]) if m.gate and "words_WC" in m.gate["state_dict"] else 0,
+            "gate_memory": _gate_memory(m.gate),
             "mapping_cameras": len(cams),
             "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
@@ -66,10 +67,22 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             **({"mapping_cameras_list": cams} if cameras else {})}
 
 
+def _gate_memory(gate: dict | None) -> dict | None:
+    """The gate's retrieval memory: samples, dimensions, neighbours voting (None: none)."""
+    sd = (gate or {}).get("state_dict", {})
+    if "memory_MR" not in sd:
+        return None
+    return {"samples": int(sd["memory_MR"].shape[0]), "dims": int(sd["memory_MR"].shape[1]), "knn": int(sd["knn"])}
+
+
 def _gate_text(s: dict) -> str:
     if not s["gate"]:
         return "no"
-    return f"VLAD on {s['gate_words']} visual words" if s["gate_words"] else "per-channel mean and std"
+    text = f"VLAD on {s['gate_words']} visual words" if s["gate_words"] else "per-channel mean and std"
+    if s["gate_memory"]:
+        mem = s["gate_memory"]
+        text += f", memory of {mem['samples']} samples ({mem['dims']}-d), {mem['knn']} nearest vote"
+    return text
 
 
 def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:

@@ -2,10 +2,12 @@
 words, :mod:`mace_engine.model.visual_words`; maps from before them: per-channel mean and standard deviation
 over the cells) -> MLP -> one logit per expert; a router bias ``bias_K`` (not trained by gradients: ALF-LB
 moves it, see :mod:`mace_engine.train.balance`) is added before routing. Inference routes to
-``argmax(z + b)``: one expert per image. The state dict describes the architecture (and holds the words)."""
+``argmax(z + b)``: one expert per image; a gate with a retrieval memory (``Gate.remember``) routes to the argmax
+of softmax(z + b) times the vote of the mapping samples nearest the image. The state dict describes the
+architecture (and holds the words and the memory)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn as nn
@@ -20,6 +22,11 @@ class GateConfig:
     experts: int
     hidden: int = 256
     words: int = 0  # visual words W: the embedding is VLAD, W * C; 0: per-channel mean and std, 2C
+    # A retrieval memory (``Gate.remember``): M training samples' embeddings, PCA-reduced to R dimensions,
+    # and their targets; routing multiplies the MLP's probabilities by the vote of the ``knn`` nearest. 0: none.
+    memory: int = 0
+    memory_dims: int = 0
+    knn: int = 0
 
     @property
     def embedding_dim(self) -> int:
@@ -27,6 +34,9 @@ class GateConfig:
 
 
 MIN_EMBED_CELLS = 8
+#: Added to every expert's share of the memory's vote before it multiplies the MLP's probabilities: an expert
+#: none of the nearest samples names keeps a say where the MLP is sure of it.
+VOTE_FLOOR = 0.01
 
 
 def embed(feats_Chw: torch.Tensor, keep_N: torch.Tensor | None = None, words_WC: torch.Tensor | None = None) -> torch.Tensor:
@@ -61,6 +71,47 @@ class Gate(nn.Module):
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden)
         self.fc3 = nn.Linear(cfg.hidden, cfg.experts)
         self.register_buffer("bias_K", torch.zeros(cfg.experts))
+        if cfg.memory:
+            self._memory_buffers(torch.zeros(cfg.embedding_dim), torch.zeros(cfg.embedding_dim, cfg.memory_dims),
+                                 torch.zeros(cfg.memory, cfg.memory_dims), torch.zeros(cfg.memory, dtype=torch.long),
+                                 cfg.knn)
+
+    def _memory_buffers(self, mean_D, basis_DR, memory_MR, target_M, knn: int) -> None:
+        self.register_buffer("knn", torch.tensor(knn))  # in the state dict, so the map describes its gate
+        self.register_buffer("memory_mean_D", mean_D.float())
+        self.register_buffer("memory_basis_DR", basis_DR.half())  # fp16: half the bytes, same neighbours
+        self.register_buffer("memory_MR", memory_MR.half())
+        self.register_buffer("memory_target_M", target_M.long())
+
+    @torch.no_grad()
+    def remember(self, emb_SD: torch.Tensor, target_S: torch.Tensor, knn: int, dims: int) -> None:
+        """Keep a retrieval memory of S training samples (gate inputs ``emb_SD`` and their target experts):
+        their PCA to ``dims`` dimensions (fewer where S or D is smaller), unit-normalised, in fp16. From then
+        on ``probs`` multiplies the MLP's probabilities by the similarity-weighted vote of the ``knn`` samples
+        nearest the image (cosine in that space), each expert's share plus ``VOTE_FLOOR``.
+
+        Why: the MLP fits its training images (99.5 % of their targets on the large town) but routes the
+        queries, seen from other angles and heights, less well (89 %); a vote of the nearest mapping images
+        is place recognition, which is what the gate has to do (README, "The gate's memory")."""
+        if knn < 1 or dims < 1:
+            raise ValueError(f"a gate memory needs knn >= 1 and dims >= 1, got {knn}, {dims}")
+        mean_D = emb_SD.float().mean(dim=0)
+        x_SD = emb_SD.float() - mean_D
+        _, _, v_RD = torch.linalg.svd(x_SD, full_matrices=False)
+        basis_DR = v_RD[:dims].T.contiguous()
+        knn = min(knn, len(emb_SD))
+        self._memory_buffers(mean_D, basis_DR, F.normalize(x_SD @ basis_DR, dim=1), target_S, knn)
+        self.cfg = replace(self.cfg, memory=len(emb_SD), memory_dims=basis_DR.shape[1], knn=knn)
+
+    @torch.no_grad()
+    def vote(self, emb_BD: torch.Tensor) -> torch.Tensor:
+        """(B, K) each expert's share of the similarity-weighted vote of the memory's ``knn`` samples nearest
+        each embedding (needs ``remember``)."""
+        q_BR = F.normalize((emb_BD.float() - self.memory_mean_D) @ self.memory_basis_DR.float(), dim=1)
+        sim_Bn, idx_Bn = (q_BR @ self.memory_MR.float().T).topk(self.cfg.knn, dim=1)  # n = knn
+        votes_BK = torch.zeros(len(emb_BD), self.cfg.experts).scatter_add_(
+            1, self.memory_target_M[idx_Bn], sim_Bn.clamp(min=1e-6))  # a negative cosine is no vote
+        return votes_BK / votes_BK.sum(dim=1, keepdim=True)
 
     def embed(self, feats_Chw: torch.Tensor, keep_N: torch.Tensor | None = None) -> torch.Tensor:
         """This gate's input from an image's features ``(C, h, w)`` or cells ``(C, N)``: see ``embed``."""
@@ -73,14 +124,19 @@ class Gate(nn.Module):
 
     @torch.no_grad()
     def route(self, emb_BD: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(expert index (B,), confidence (B,)): argmax and softmax probability of z + b."""
+        """(expert index (B,), confidence (B,)): argmax and probability of ``probs``."""
         conf, k = self.probs(emb_BD).max(dim=-1)
         return k, conf
 
     @torch.no_grad()
     def probs(self, emb_BD: torch.Tensor) -> torch.Tensor:
-        """(B, K) softmax of the biased logits z + b: the routing order and confidence per expert."""
-        return torch.softmax(self(emb_BD) + self.bias_K, dim=-1)
+        """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``) and
+        renormalised: the routing order and confidence per expert."""
+        p_BK = torch.softmax(self(emb_BD) + self.bias_K, dim=-1)
+        if not self.cfg.memory:
+            return p_BK
+        p_BK = p_BK * (self.vote(emb_BD) + VOTE_FLOOR)
+        return p_BK / p_BK.sum(dim=-1, keepdim=True)
 
 
 def gate_from_state_dict(sd: dict) -> Gate:
@@ -88,8 +144,10 @@ def gate_from_state_dict(sd: dict) -> Gate:
     words_WC = sd.get("words_WC")
     D = sd["fc1.weight"].shape[1]
     W, C = (words_WC.shape[0], words_WC.shape[1]) if words_WC is not None else (0, D // 2)
-    g = Gate(GateConfig(channels=C, experts=sd["fc3.weight"].shape[0], hidden=sd["fc1.weight"].shape[0], words=W),
-             words_WC)
+    M, R = tuple(sd["memory_MR"].shape) if "memory_MR" in sd else (0, 0)
+    knn = int(sd["knn"]) if "knn" in sd else 0
+    g = Gate(GateConfig(channels=C, experts=sd["fc3.weight"].shape[0], hidden=sd["fc1.weight"].shape[0], words=W,
+                        memory=M, memory_dims=R, knn=knn), words_WC)
     g.load_state_dict(sd)
     g.eval()
     return g

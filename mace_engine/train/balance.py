@@ -33,6 +33,14 @@ class BalanceConfig:
         if self.target not in BALANCE_TARGETS:
             raise ValueError(f"balance target must be one of {BALANCE_TARGETS}, got {self.target!r}")
 
+    @classmethod
+    def of_gate(cls, gate_info: dict) -> "BalanceConfig":
+        """The balancing a map's gate was trained with (``SceneMap.gate``: its ``balance``, ``tau`` and
+        ``balance_target``; maps from before session 31 record no target: ALF-LB's uniform rule), so a gate
+        retrained on the map's experts balances as the map's did (gamma and eta are not recorded: defaults)."""
+        return cls(enabled=bool(gate_info.get("balance", True)), tau=float(gate_info.get("tau", cls.tau)),
+                   target=gate_info.get("balance_target", "uniform"))
+
 
 def gumbel_weights(logits_BK: torch.Tensor, bias_K: torch.Tensor, tau: float, generator: torch.Generator) -> torch.Tensor:
     u = torch.rand(logits_BK.shape, generator=generator).clamp(1e-9, 1 - 1e-9)

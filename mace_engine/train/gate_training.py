@@ -51,6 +51,11 @@ class GateTrainConfig:
     # words 97.2 / 99.4 / 98.9 / 100 % (a histogram of the same words: 76 / 86 / 96 / 97 %).
     # 32 words: a 2048-d input, 2.1 MB of gate weights.
     words: int = 32
+    # The gate's retrieval memory (``Gate.remember``): the final gate keeps its training samples' embeddings
+    # (PCA to ``knn_dims``, fp16) and targets, and routing multiplies its probabilities by the vote of the
+    # ``knn`` nearest. 0: no memory (the maps before it).
+    knn: int = 0
+    knn_dims: int = 256
     seed: int = 0
 
 
