@@ -42,6 +42,7 @@ from mace_engine.train.balance import Balancer, BalanceConfig
 from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
 from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, rows_per_frame, rows_per_view,
                                              train_gate)
+from mace_engine.train.partition import nearest_camera
 
 ap = argparse.ArgumentParser()
 ap.add_argument("map")
@@ -106,31 +107,33 @@ poker = inl.argmax(1)
 # the issue's routing accuracy: the expert of the region holding the query's nearest mapping camera, or one with
 # at least its inliers (bench.localization.routing_accuracy, on the unrefined inlier counts above)
 cams = m.scene["mapping_cameras"]
-cam_pos = np.array([np.array(c["c2w"])[:3, 3] for c in cams])
-q_pos = np.array([f.c2w_44[:3, 3] for f in tests])
-want_Q = np.array([c["cluster"] for c in cams])[((q_pos[:, None] - cam_pos[None]) ** 2).sum(-1).argmin(1)]
+near_Q, _ = nearest_camera(np.array([np.array(c["c2w"])[:3, 3] for c in cams]),
+                           np.array([f.c2w_44[:3, 3] for f in tests]))
+want_Q = np.array([c["cluster"] for c in cams])[near_Q]
 
 
 def score(name, k_Q, quiet=False):
+    """Share of the queries within 25 cm / 2 deg on the experts ``k_Q``; prints the line unless ``quiet``."""
     a = np.arange(Q)
-    t, r = te[a, k_Q], re[a, k_Q]
+    share = float(np.mean(ok_QK[a, k_Q]))
     if quiet:
-        return float(np.mean(ok_QK[a, k_Q]))
+        return share
+    t, r = te[a, k_Q], re[a, k_Q]
     routing = np.mean((k_Q == want_Q) | (inl[a, k_Q] >= inl[a, want_Q]))
     print(f"{name:34s} loc {100 * np.mean(np.isfinite(t)):5.1f}%  25cm/2deg {100 * np.mean(ok_QK[a, k_Q]):5.1f}%  "
           f"median {100 * np.median(t):5.2f} cm / {np.median(r):.3f} deg  agree-Poker {100 * np.mean(k_Q == poker):5.1f}%  "
           f"routing {100 * routing:5.1f}%  "
           f"usage {np.bincount(k_Q, minlength=K).tolist()}", flush=True)
-    return float(np.mean(ok_QK[a, k_Q]))
+    return share
 
 
 print(f"some expert within 25 cm / 2 deg: {100 * ok_QK.any(1).mean():.1f}%")
 score("Poker (most inliers)", poker)
 map_gate = gate_from_state_dict(m.gate["state_dict"])  # on its own embedding (mean/std or VLAD)
-map_z = map_gate(torch.stack([map_gate.embed(f.T) for f in qfeat]))
+map_emb = torch.stack([map_gate.embed(f.T) for f in qfeat])
+map_z = map_gate(map_emb)
 print(f"map's gate bias {[round(float(b), 2) for b in map_gate.bias_K]}")
 if map_gate.cfg.memory:  # a gate with a retrieval memory (--gate-knn): also the same gate without it
-    map_emb = torch.stack([map_gate.embed(f.T) for f in qfeat])
     score(f"map's gate (memory, knn {map_gate.cfg.knn})", map_gate.probs(map_emb).argmax(1).numpy())
 for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (README, "The large town")
     score("map's gate" + (" w/o memory" if map_gate.cfg.memory else "") + ("" if s == 1 else f", z + {s:g} b"),
