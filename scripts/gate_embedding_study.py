@@ -5,6 +5,7 @@ augmented views toward the same targets, are scored on those results.
 
     .venv/bin/python scripts/gate_embedding_study.py MAP.mace DATA [--buffer-cells 500000] [--words 32,64]
         [--seeds 3] [--ensemble N] [--knn 1,5] [--knn-dims 256] [--map-words] [--kinds meanstd,bow,vlad,meanstd+bow] [--cache per_query.npz]
+        [--vote-powers 0,1,2,4,8,16] [--map-only]
 
 Embeddings: ``meanstd`` (the map's: per-channel mean and std of the textured cells), ``bow-W`` (soft
 histogram of the cells over W visual words, the engine's spherical k-means of the buffer's features;
@@ -14,7 +15,9 @@ views nearest the query by cosine of that embedding).
 ``--ensemble N``: also the gates of each N consecutive seeds together (mean of their probabilities);
 ``--map-words``: the map's own codebook (VLAD, BoW and mean/std+BoW alike, where W matches) instead of one
 from this script's buffer.
-The map's own gate is also scored with its ALF-LB bias halved and removed (argmax of z + s b, s = 0.5, 0).
+The map's own gate is also scored with its ALF-LB bias halved and removed (argmax of z + s b, s = 0.5, 0), and,
+where it has a retrieval memory (``--gate-knn``), with the vote raised to each of ``--vote-powers``
+(``Gate.set_vote_power``: 0 = the MLP alone). ``--map-only``: stop there (no fresh gates).
 One line per gate: % of queries routed to an expert that localizes them, % within 25 cm / 2 deg, median
 cm / deg (inf for not localized), agreement with Poker's choice, routing accuracy as the bench measures it.
 """
@@ -55,6 +58,8 @@ ap.add_argument("--map-words", action="store_true", help="the map's own words fo
 ap.add_argument("--ensemble", type=int, default=0, help="also score the mean probability of each N seeds' gates")
 ap.add_argument("--knn", default="1", help="comma list of k: also route each query by its k nearest training samples' targets (cosine)")
 ap.add_argument("--knn-dims", default="", help="comma list of d: also the knn routes on a d-dim PCA of the embedding")
+ap.add_argument("--vote-powers", default="0,1,2,4,8,16", help="a map gate's memory: score its routing at each vote power")
+ap.add_argument("--map-only", action="store_true", help="score the map's own gate only (no fresh gates)")
 ap.add_argument("--cache", default=None, help="per-query, per-expert results: reused when the file exists")
 args = ap.parse_args()
 logging.basicConfig(level=logging.WARNING)
@@ -134,18 +139,23 @@ map_emb = torch.stack([map_gate.embed(f.T) for f in qfeat])
 map_z = map_gate(map_emb)
 print(f"map's gate bias {[round(float(b), 2) for b in map_gate.bias_K]}")
 if map_gate.cfg.memory:  # a gate with a retrieval memory (--gate-knn): also the same gate without it
-    score(f"map's gate (memory, knn {map_gate.cfg.knn})", map_gate.probs(map_emb).argmax(1).numpy())
+    score(f"map's gate (memory, knn {map_gate.cfg.knn}, power {map_gate.cfg.vote_power:g})",
+          map_gate.probs(map_emb).argmax(1).numpy())
+    mapped_power = map_gate.cfg.vote_power
+    for power in [float(v) for v in args.vote_powers.split(",") if v]:
+        map_gate.set_vote_power(power)
+        score(f"map's gate, vote power {power:g}", map_gate.probs(map_emb).argmax(1).numpy())
+    map_gate.set_vote_power(mapped_power)
 for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (README, "The large town")
     score("map's gate" + (" w/o memory" if map_gate.cfg.memory else "") + ("" if s == 1 else f", z + {s:g} b"),
           (map_z + s * map_gate.bias_K).argmax(1).numpy())
+if args.map_only:
+    raise SystemExit(0)
 
 # 2. training samples: the mapping images and the buffer's augmented views, targets as build_map makes them
 bcfg = m.config["map"]["buffer"]
 bcfg = replace(BufferConfig(**{**bcfg, "augment": AugmentConfig(**bcfg["augment"])}), size=args.buffer_cells)
 t0 = time.time()
-# the buffer's cell order draws from torch's global generator (the mapping seeds it first): seed it here too, so
-# the study gives the same gates whether or not the queries above were localized in this process
-torch.manual_seed(m.config["map"]["seed"])
 buf = build_buffer(enc, frames, bcfg, seed=m.config["map"]["seed"])
 gcfg = GateTrainConfig()
 balance = BalanceConfig.of_gate(m.gate)  # fresh gates balance as the map's did

@@ -170,6 +170,13 @@ def test_flat_cells_are_left_out_of_mapping_and_localization():
     keep_hw = keep_N.reshape(6, 8)
     assert keep_hw[:, 4:].all() and not keep_hw[:, :4].any() and len(pix_M2) == keep_N.sum()
     assert localizer({}).cells(im, 6, 8)[0].all()
+    # the cell order is the seed's alone: torch's global generator, advanced in between, changes nothing
+    small = BufferConfig(size=20, max_passes=1, augment=still, min_cell_std=4.0)  # 20 of the view's 24 cells
+    def pixels(seed):
+        return build_buffer(enc, [None], small, seed=seed, images=[(im, K, np.eye(4))]).pixel_N2
+    first = pixels(3)
+    torch.rand(1000)
+    assert torch.equal(pixels(3), first) and not torch.equal(pixels(4), first)
 
 
 def test_cell_centres_opencv_convention():

@@ -198,9 +198,21 @@ def test_gate_memory_votes_for_the_nearest_samples_and_travels_in_the_state_dict
     assert (h.cfg.memory, h.cfg.memory_dims, h.cfg.knn) == (120, 8, 5)
     torch.testing.assert_close(h.probs(query_QD), g.probs(query_QD))
     g.bias_K += torch.tensor([0.0, 0.0, 20.0])  # the MLP (biased) is all but certain of expert 2
-    assert g.route(query_QD[:1])[0].item() == 2
+    assert g.route(query_QD[:1])[0].item() == 2  # ... at power 1: log(0.01 / 1.01) = -4.6 against 20
+    g.set_vote_power(8.0)  # the vote weighed 8x: 8 x -4.6 = -37 against the bias's 20
+    assert g.route(query_QD[:1])[0].item() == truth_Q[0].item()
+    h = gate_from_state_dict(g.state_dict())
+    assert h.cfg.vote_power == 8.0 and torch.equal(h.route(query_QD)[0], g.route(query_QD)[0])
+    g.set_vote_power(0.0)  # the MLP alone
+    torch.testing.assert_close(g.probs(query_QD), torch.softmax(g(query_QD) + g.bias_K, dim=-1))
+    old_sd = {k: v for k, v in g.state_dict().items() if k != "vote_power"}  # session 33's memories: power 1
+    assert gate_from_state_dict(old_sd).cfg.vote_power == 1.0
     with pytest.raises(ValueError, match="knn >= 1"):
         Gate(GateConfig(channels=16, experts=3)).remember(emb_SD, target_S, knn=0, dims=8)
+    with pytest.raises(ValueError, match="finite power"):
+        g.set_vote_power(float("inf"))
+    with pytest.raises(ValueError, match="gate memory"):
+        Gate(GateConfig(channels=16, experts=3)).set_vote_power(2.0)
 
 
 def test_vlad_matches_its_definition_and_the_codebook_is_deterministic():
@@ -341,6 +353,11 @@ def test_gate_options_reach_the_config_and_reject_negatives(tiny_scene, tmp_path
     assert mapping_config(p.parse_args([])).gate.knn == GateTrainConfig().knn
     with pytest.raises(MaceError, match="--gate-knn must be >= 0"):
         mapping_config(p.parse_args(["--gate-knn", "-1"]))
+    assert mapping_config(p.parse_args(["--gate-vote-power", "4"])).gate.vote_power == 4.0
+    assert mapping_config(p.parse_args([])).gate.vote_power == GateTrainConfig().vote_power == 1.0
+    for bad in ("-1", "inf", "nan"):
+        with pytest.raises(MaceError, match="--gate-vote-power must be finite and >= 0"):
+            mapping_config(p.parse_args(["--gate-vote-power", bad]))
     r = subprocess.run([sys.executable, "-m", "mace_engine", "map", str(tiny_scene), "-o", str(tmp_path / "m.mace"),
                         "--experts", "2", "--gate-words", "-1"], capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "--gate-words must be >= 0" in r.stderr and not (tmp_path / "m.mace").exists()
@@ -374,15 +391,27 @@ def test_a_map_whose_gate_has_a_memory_saves_loads_and_localizes(k2_map, tiny_sc
     frames = load_capture(tiny_scene).split("train")
     min_std = m.config["map"]["buffer"]["min_cell_std"]
     emb_FD = image_embeddings(encoder_from_info(m.encoder, None), frames, m.short_side, min_std, gate.words_WC)
-    gate.remember(emb_FD, torch.tensor(m.gate["targets"]), knn=3, dims=16)
+    gate.remember(emb_FD, torch.tensor(m.gate["targets"]), knn=3, dims=16, power=2.0)
     m.gate = {**m.gate, "state_dict": gate.state_dict()}
     save_map(m, tmp_path / "memory.mace")
     info = json.loads(mace("info", tmp_path / "memory.mace", "--json").stdout)
-    assert info["gate_memory"] == {"samples": len(frames), "dims": 16, "knn": 3}
+    assert info["gate_memory"] == {"samples": len(frames), "dims": 16, "knn": 3, "vote_power": 2.0}
+    assert "3 nearest vote (power 2)" in mace("info", tmp_path / "memory.mace").stdout
     assert json.loads(mace("info", k2_map, "--json").stdout)["gate_memory"] is None
     mace("eval", tmp_path / "memory.mace", tiny_scene, "--json", tmp_path / "eval.json")
     frames_out = json.loads((tmp_path / "eval.json").read_text())["frames"]
     assert frames_out and all(f["experts_run"] == 1 and 0 < f["gate_confidence"] <= 1 for f in frames_out)
+    # the bench puts the same map without its memory beside it: same experts, the MLP's routing alone
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "memory.mace").rename(tmp_path / "maps" / "MACE.mace")
+    mace("bench", "localization", tiny_scene, "--variants", "MACE", "--from-maps", tmp_path / "maps",
+         "--json", tmp_path / "bench.json")
+    data = json.loads((tmp_path / "bench.json").read_text())
+    rows = {r["method"]: r for r in data["rows"]}
+    assert (data["gate_knn"], data["gate_vote_power"]) == (3, 2.0)
+    bare, full = rows["MACE w/o gate memory"], rows["MACE"]
+    assert bare["experts_run_mean"] == 1 and bare["routing_accuracy"] is not None
+    assert bare["map_mb"] == full["map_mb"] and 0 < bare["active_mb"] < full["active_mb"]
 
 
 def test_fallback_tries_the_runner_up_only_where_the_routed_expert_fails(k2_map, tiny_scene, tmp_path):
@@ -451,7 +480,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
          "--keep-maps", kept)
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
-    assert data["gate_knn"] == 0  # the default gate has no memory
+    assert (data["gate_knn"], data["gate_vote_power"]) == (0, 1.0)  # the default gate has no memory
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
     assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "ACE w/o refinement", "MACE w/o refinement",

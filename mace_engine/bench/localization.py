@@ -1,6 +1,7 @@
 """``mace bench localization DATA``: the paper's table in one run on one machine: ACE (1 expert), Poker
 (the MACE map's K experts, all run, most inliers win), MACE, MACE + fallback (the same map; the other experts, in the gate's
-order, try the images the routed expert does not localize until one does), MACE w/o ALF-LB, MACE w/o decoder, plus a
+order, try the images the routed expert does not localize until one does), MACE w/o gate memory (where the MACE
+map's gate has one: the same map, routing on the MLP alone), MACE w/o ALF-LB, MACE w/o decoder, plus a
 figure (training cameras top-down coloured by the expert the gate routes them to; expert usage on the
 queries with and without balancing)."""
 from __future__ import annotations
@@ -21,6 +22,7 @@ from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.refine import RefineConfig
+from mace_engine.model.gate import without_memory
 from mace_engine.model.mapfile import SceneMap, load_map
 from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
@@ -99,6 +101,7 @@ def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: 
     Poker and MACE + fallback (``fallback`` experts after the routed one; None: all) on the MACE map, plus
     (``refine_ablation``) the rows of ``UNREFINED`` without the keypoint refinement."""
     runs = {}  # label -> (map name, routing, fallback, keypoint refinement)
+    maps, map_mb = _with_memoryless_gate(maps, map_mb)
     for name, m in maps.items():
         runs[name] = (name, "gate", 0, True)
         if name == "MACE" and len(m.experts) > 1:
@@ -115,6 +118,19 @@ def evaluate_maps(maps: dict[str, SceneMap], map_mb: dict[str, float], capture: 
                  gate_scored=routing == "gate" and not fb)
             for label, (name, routing, fb, _) in runs.items()]
     return rows, results
+
+
+MEMORYLESS = "MACE w/o gate memory"
+
+
+def _with_memoryless_gate(maps: dict[str, SceneMap], map_mb: dict[str, float]):
+    """``maps`` plus, where the MACE map's gate has a retrieval memory (``--gate-knn``), the same map with the
+    memory dropped (``MEMORYLESS``): the two rows then differ in routing alone, experts and MLP the same."""
+    m = maps.get("MACE")
+    if m is None or m.gate is None or "memory_MR" not in m.gate["state_dict"]:
+        return maps, map_mb
+    bare = dataclasses.replace(m, gate={**m.gate, "state_dict": without_memory(m.gate["state_dict"])})
+    return {**maps, MEMORYLESS: bare}, {**map_mb, MEMORYLESS: map_mb["MACE"]}
 
 
 def map_file_name(variant: str) -> str:
@@ -168,7 +184,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
-            "width": cfg.width, "gate_knn": _gate_knn(maps),
+            "width": cfg.width, **_gate_memory(maps),
             "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
@@ -188,10 +204,12 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
 
 
-def _gate_knn(maps: dict[str, SceneMap]) -> int:
-    """The MACE map's gate memory: nearest samples voting (0: none, or no MACE map in the run)."""
+def _gate_memory(maps: dict[str, SceneMap]) -> dict:
+    """The MACE map's gate memory, as its gate holds it: nearest samples voting (0: none, or no MACE map in the
+    run) and the vote's power (1 for the first memories, which did not record one)."""
     m = maps.get("MACE")
-    return int(m.config["map"]["gate"].get("knn", 0)) if m is not None and m.gate is not None else 0
+    sd = m.gate["state_dict"] if m is not None and m.gate is not None else {}
+    return {"gate_knn": int(sd.get("knn", 0)), "gate_vote_power": float(sd.get("vote_power", 1.0))}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

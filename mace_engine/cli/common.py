@@ -77,6 +77,9 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: the gate keeps a memory of its training samples (PCA of their embeddings) and "
                         "multiplies its probabilities by the vote of the N nearest; 0 = no memory "
                         f"(default {d.gate.knn})")
+    p.add_argument("--gate-vote-power", type=float, default=d.gate.vote_power, metavar="P",
+                   help="MACE with --gate-knn: the vote's weight against the MLP's probabilities (the vote's shares "
+                        f"raised to P; 0 = the MLP alone, large = the vote decides) (default {d.gate.vote_power:g})")
     p.add_argument("--balance-target", default=d.balance.target, choices=BALANCE_TARGETS,
                    help="MACE: the expert usage ALF-LB's bias steers toward: targets (each expert's share of the "
                         "gate's training targets: regions of unequal size keep their share; README \"The large "
@@ -113,11 +116,14 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--gate-words must be >= 0, got {args.gate_words}")
     if args.gate_knn < 0:
         raise MaceError(f"--gate-knn must be >= 0, got {args.gate_knn}")
+    if not 0 <= args.gate_vote_power < float("inf"):
+        raise MaceError(f"--gate-vote-power must be finite and >= 0, got {args.gate_vote_power:g}")
     centres = getattr(args, "decoder_centres", d.decoder_centres)
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
                                decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
-                               gate=dataclasses.replace(d.gate, words=args.gate_words, knn=args.gate_knn),
+                               gate=dataclasses.replace(d.gate, words=args.gate_words, knn=args.gate_knn,
+                                                         vote_power=args.gate_vote_power),
                                balance=dataclasses.replace(d.balance, target=args.balance_target))

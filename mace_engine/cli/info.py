@@ -68,11 +68,12 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
 
 
 def _gate_memory(gate: dict | None) -> dict | None:
-    """The gate's retrieval memory: samples, dimensions, neighbours voting (None: none)."""
+    """The gate's retrieval memory: samples, dimensions, neighbours voting, the vote's power (None: none)."""
     sd = (gate or {}).get("state_dict", {})
     if "memory_MR" not in sd:
         return None
-    return {"samples": int(sd["memory_MR"].shape[0]), "dims": int(sd["memory_MR"].shape[1]), "knn": int(sd["knn"])}
+    return {"samples": int(sd["memory_MR"].shape[0]), "dims": int(sd["memory_MR"].shape[1]), "knn": int(sd["knn"]),
+            "vote_power": float(sd.get("vote_power", 1.0))}  # the first memories had none: power 1
 
 
 def _gate_text(s: dict) -> str:
@@ -81,7 +82,7 @@ def _gate_text(s: dict) -> str:
     text = f"VLAD on {s['gate_words']} visual words" if s["gate_words"] else "per-channel mean and std"
     if s["gate_memory"]:
         mem = s["gate_memory"]
-        text += f", memory of {mem['samples']} samples ({mem['dims']}-d), {mem['knn']} nearest vote"
+        text += f", memory of {mem['samples']} samples ({mem['dims']}-d), {mem['knn']} nearest vote (power {mem['vote_power']:g})"
     return text
 
 

@@ -3,8 +3,8 @@ words, :mod:`mace_engine.model.visual_words`; maps from before them: per-channel
 over the cells) -> MLP -> one logit per expert; a router bias ``bias_K`` (not trained by gradients: ALF-LB
 moves it, see :mod:`mace_engine.train.balance`) is added before routing. Inference routes to
 ``argmax(z + b)``: one expert per image; a gate with a retrieval memory (``Gate.remember``) routes to the argmax
-of softmax(z + b) times the vote of the mapping samples nearest the image. The state dict describes the
-architecture (and holds the words and the memory)."""
+of softmax(z + b) times the vote of the mapping samples nearest the image, raised to the memory's power. The
+state dict describes the architecture (and holds the words and the memory)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -23,10 +23,12 @@ class GateConfig:
     hidden: int = 256
     words: int = 0  # visual words W: the embedding is VLAD, W * C; 0: per-channel mean and std, 2C
     # A retrieval memory (``Gate.remember``): M training samples' embeddings, PCA-reduced to R dimensions,
-    # and their targets; routing multiplies the MLP's probabilities by the vote of the ``knn`` nearest. 0: none.
+    # and their targets; routing multiplies the MLP's probabilities by the vote of the ``knn`` nearest, raised
+    # to ``vote_power`` (0: the MLP alone; large: the vote decides, the MLP breaks ties). memory 0: none.
     memory: int = 0
     memory_dims: int = 0
     knn: int = 0
+    vote_power: float = 1.0
 
     @property
     def embedding_dim(self) -> int:
@@ -74,34 +76,42 @@ class Gate(nn.Module):
         if cfg.memory:
             self._memory_buffers(torch.zeros(cfg.embedding_dim), torch.zeros(cfg.embedding_dim, cfg.memory_dims),
                                  torch.zeros(cfg.memory, cfg.memory_dims), torch.zeros(cfg.memory, dtype=torch.long),
-                                 cfg.knn)
+                                 cfg.knn, cfg.vote_power)
 
-    def _memory_buffers(self, mean_D, basis_DR, memory_MR, target_M, knn: int) -> None:
+    def _memory_buffers(self, mean_D, basis_DR, memory_MR, target_M, knn: int, power: float) -> None:
         self.register_buffer("knn", torch.tensor(knn))  # in the state dict, so the map describes its gate
+        self.register_buffer("vote_power", torch.tensor(float(power)))
         self.register_buffer("memory_mean_D", mean_D.float())
         self.register_buffer("memory_basis_DR", basis_DR.half())  # fp16: half the bytes, same neighbours
         self.register_buffer("memory_MR", memory_MR.half())
         self.register_buffer("memory_target_M", target_M.long())
 
     @torch.no_grad()
-    def remember(self, emb_SD: torch.Tensor, target_S: torch.Tensor, knn: int, dims: int) -> None:
+    def remember(self, emb_SD: torch.Tensor, target_S: torch.Tensor, knn: int, dims: int, power: float = 1.0) -> None:
         """Keep a retrieval memory of S training samples (gate inputs ``emb_SD`` and their target experts):
         their PCA to ``dims`` dimensions (fewer where S or D is smaller), unit-normalised, in fp16. From then
         on ``probs`` multiplies the MLP's probabilities by the similarity-weighted vote of the ``knn`` samples
-        nearest the image (cosine in that space), each expert's share plus ``VOTE_FLOOR``.
+        nearest the image (cosine in that space), each expert's share plus ``VOTE_FLOOR``, raised to ``power``.
 
         Why: the MLP fits its training images (99.5 % of their targets on the large town) but routes the
         queries, seen from other angles and heights, less well (89 %); a vote of the nearest mapping images
         is place recognition, which is what the gate has to do (README, "The gate's memory")."""
-        if knn < 1 or dims < 1:
-            raise ValueError(f"a gate memory needs knn >= 1 and dims >= 1, got {knn}, {dims}")
+        if knn < 1 or dims < 1 or not 0 <= power < float("inf"):
+            raise ValueError(f"a gate memory needs knn >= 1, dims >= 1 and a finite power >= 0, got {knn}, {dims}, {power}")
         mean_D = emb_SD.float().mean(dim=0)
         x_SD = emb_SD.float() - mean_D
         _, _, v_RD = torch.linalg.svd(x_SD, full_matrices=False)
         basis_DR = v_RD[:dims].T.contiguous()
         knn = min(knn, len(emb_SD))
-        self._memory_buffers(mean_D, basis_DR, F.normalize(x_SD @ basis_DR, dim=1), target_S, knn)
-        self.cfg = replace(self.cfg, memory=len(emb_SD), memory_dims=basis_DR.shape[1], knn=knn)
+        self._memory_buffers(mean_D, basis_DR, F.normalize(x_SD @ basis_DR, dim=1), target_S, knn, power)
+        self.cfg = replace(self.cfg, memory=len(emb_SD), memory_dims=basis_DR.shape[1], knn=knn, vote_power=power)
+
+    def set_vote_power(self, power: float) -> None:
+        """Weigh the memory's vote by ``power`` from now on (``remember``'s ``power``; needs a memory)."""
+        if not self.cfg.memory or not 0 <= power < float("inf"):
+            raise ValueError(f"a vote power needs a gate memory and a finite power >= 0, got {power}")
+        self.vote_power.fill_(float(power))
+        self.cfg = replace(self.cfg, vote_power=float(power))
 
     @torch.no_grad()
     def vote(self, emb_BD: torch.Tensor) -> torch.Tensor:
@@ -130,13 +140,21 @@ class Gate(nn.Module):
 
     @torch.no_grad()
     def probs(self, emb_BD: torch.Tensor) -> torch.Tensor:
-        """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``) and
-        renormalised: the routing order and confidence per expert."""
-        p_BK = torch.softmax(self(emb_BD) + self.bias_K, dim=-1)
+        """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``) raised to
+        ``vote_power`` and renormalised: the routing order and confidence per expert."""
+        logp_BK = torch.log_softmax(self(emb_BD) + self.bias_K, dim=-1)
         if not self.cfg.memory:
-            return p_BK
-        p_BK = p_BK * (self.vote(emb_BD) + VOTE_FLOOR)
-        return p_BK / p_BK.sum(dim=-1, keepdim=True)
+            return logp_BK.exp()
+        # in log space: a large power would underflow the floor's share (0.01 ** 16) next to a small probability
+        return torch.softmax(logp_BK + self.vote_power * torch.log(self.vote(emb_BD) + VOTE_FLOOR), dim=-1)
+
+
+MEMORY_KEYS = ("knn", "vote_power", "memory_mean_D", "memory_basis_DR", "memory_MR", "memory_target_M")
+
+
+def without_memory(sd: dict) -> dict:
+    """A gate state dict without its retrieval memory: the same MLP, words and bias (routing on z + b)."""
+    return {k: v for k, v in sd.items() if k not in MEMORY_KEYS}
 
 
 def gate_from_state_dict(sd: dict) -> Gate:
@@ -146,8 +164,11 @@ def gate_from_state_dict(sd: dict) -> Gate:
     W, C = (words_WC.shape[0], words_WC.shape[1]) if words_WC is not None else (0, D // 2)
     M, R = tuple(sd["memory_MR"].shape) if "memory_MR" in sd else (0, 0)
     knn = int(sd["knn"]) if "knn" in sd else 0
+    if M and "vote_power" not in sd:  # the first memories (session 33) multiplied by the vote once
+        sd = {**sd, "vote_power": torch.tensor(1.0)}
+    power = float(sd["vote_power"]) if M else 1.0
     g = Gate(GateConfig(channels=C, experts=sd["fc3.weight"].shape[0], hidden=sd["fc1.weight"].shape[0], words=W,
-                        memory=M, memory_dims=R, knn=knn), words_WC)
+                        memory=M, memory_dims=R, knn=knn, vote_power=power), words_WC)
     g.load_state_dict(sd)
     g.eval()
     return g

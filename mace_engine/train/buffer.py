@@ -105,8 +105,10 @@ def cell_targets(points_M3: np.ndarray, K_33: np.ndarray, w2c_44: np.ndarray, h:
 def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed: int = 0,
                  images=None, points_F: list | None = None) -> TrainingBuffer:
     """``points_F``: per frame, ``train.triangulate.FramePoints`` (world points) for the cells' depth
-    targets; None: no targets."""
+    targets; None: no targets. The views and cell orders draw from generators seeded by ``seed`` alone, not
+    torch's global one: the same seed gives the same buffer whatever ran before in the process."""
     rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
     images = images if images is not None else load_images(frames, cfg.short_side)
     feats, pixels, views, targets = [], [], [], []
     w2cs, Ks, frame_ids = [], [], []
@@ -126,7 +128,7 @@ def build_buffer(encoder: Encoder, frames: list[Frame], cfg: BufferConfig, seed:
                 sel = keep_hw.reshape(-1)
                 f_NC = f_CHW.reshape(f_CHW.shape[0], -1).T[sel]
                 take = min(len(f_NC), cfg.size - n)
-                perm = torch.randperm(len(f_NC))[:take]
+                perm = torch.randperm(len(f_NC), generator=gen)[:take]
                 feats.append(f_NC[perm].half())
                 pixels.append(px_hw2.reshape(-1, 2)[sel][perm])
                 views.append(torch.full((take,), len(w2cs), dtype=torch.int64))

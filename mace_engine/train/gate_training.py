@@ -53,9 +53,10 @@ class GateTrainConfig:
     words: int = 32
     # The gate's retrieval memory (``Gate.remember``): the final gate keeps its training samples' embeddings
     # (PCA to ``knn_dims``, fp16) and targets, and routing multiplies its probabilities by the vote of the
-    # ``knn`` nearest. 0: no memory (the maps before it).
+    # ``knn`` nearest, raised to ``vote_power``. 0: no memory (the maps before it).
     knn: int = 0
     knn_dims: int = 256
+    vote_power: float = 1.0
     seed: int = 0
 
 

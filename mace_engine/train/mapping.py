@@ -220,7 +220,7 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
     target = gate_data.targets(cfg.seed + 1)
     gate, _, final_hist = _fit_gate(gate_data, target, K, cfg, cfg.seed + 1)
     if cfg.gate.knn:
-        gate.remember(gate_data.emb, target, cfg.gate.knn, cfg.gate.knn_dims)
+        gate.remember(gate_data.emb, target, cfg.gate.knn, cfg.gate.knn_dims, cfg.gate.vote_power)
     target = target[:len(frames)]  # the mapping images' own targets, for the stats and the map
     stats["gate_refit_s"] = time.perf_counter() - t
     routed, conf = gate.route(emb)
