@@ -354,7 +354,7 @@ def test_gate_options_reach_the_config_and_reject_negatives(tiny_scene, tmp_path
     with pytest.raises(MaceError, match="--gate-knn must be >= 0"):
         mapping_config(p.parse_args(["--gate-knn", "-1"]))
     assert mapping_config(p.parse_args(["--gate-vote-power", "4"])).gate.vote_power == 4.0
-    assert mapping_config(p.parse_args([])).gate.vote_power == GateTrainConfig().vote_power == 1.0
+    assert mapping_config(p.parse_args([])).gate.vote_power == GateTrainConfig().vote_power == 16.0
     for bad in ("-1", "inf", "nan"):
         with pytest.raises(MaceError, match="--gate-vote-power must be finite and >= 0"):
             mapping_config(p.parse_args(["--gate-vote-power", bad]))
@@ -480,7 +480,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
          "--keep-maps", kept)
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
-    assert (data["gate_knn"], data["gate_vote_power"]) == (0, 1.0)  # the default gate has no memory
+    assert (data["gate_knn"], data["gate_vote_power"]) == (0, None)  # the default gate has no memory
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
     assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "ACE w/o refinement", "MACE w/o refinement",

@@ -206,10 +206,11 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
 
 def _gate_memory(maps: dict[str, SceneMap]) -> dict:
     """The MACE map's gate memory, as its gate holds it: nearest samples voting (0: none, or no MACE map in the
-    run) and the vote's power (1 for the first memories, which did not record one)."""
+    run) and the vote's power (None without a memory; 1 for the first memories, which did not record one)."""
     m = maps.get("MACE")
     sd = m.gate["state_dict"] if m is not None and m.gate is not None else {}
-    return {"gate_knn": int(sd.get("knn", 0)), "gate_vote_power": float(sd.get("vote_power", 1.0))}
+    power = float(sd.get("vote_power", 1.0)) if "memory_MR" in sd else None
+    return {"gate_knn": int(sd.get("knn", 0)), "gate_vote_power": power}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

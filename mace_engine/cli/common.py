@@ -79,7 +79,8 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                         f"(default {d.gate.knn})")
     p.add_argument("--gate-vote-power", type=float, default=d.gate.vote_power, metavar="P",
                    help="MACE with --gate-knn: the vote's weight against the MLP's probabilities (the vote's shares "
-                        f"raised to P; 0 = the MLP alone, large = the vote decides) (default {d.gate.vote_power:g})")
+                        f"raised to P; 0 = the MLP alone, 1 = their product, 16 = the vote decides and the MLP breaks "
+                        f"its ties) (default {d.gate.vote_power:g})")
     p.add_argument("--balance-target", default=d.balance.target, choices=BALANCE_TARGETS,
                    help="MACE: the expert usage ALF-LB's bias steers toward: targets (each expert's share of the "
                         "gate's training targets: regions of unequal size keep their share; README \"The large "

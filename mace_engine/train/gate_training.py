@@ -53,10 +53,13 @@ class GateTrainConfig:
     words: int = 32
     # The gate's retrieval memory (``Gate.remember``): the final gate keeps its training samples' embeddings
     # (PCA to ``knn_dims``, fp16) and targets, and routing multiplies its probabilities by the vote of the
-    # ``knn`` nearest, raised to ``vote_power``. 0: no memory (the maps before it).
+    # ``knn`` nearest, raised to ``vote_power``. 0: no memory (the maps before it). Large town, K = 4, one map
+    # of 6000 iterations, 120 queries within 25 cm / 2 deg (docs/results/gate_memory_large_6000.txt): the MLP
+    # alone 81.7 %, power 1 (session 33's product) 85.0 %, 8 86.7 %, 16 87.5 % (Poker 95.8 %); at 1200
+    # iterations 39.2 / 40.8 / 41.7 / 41.7 %. At 16 the vote decides and the MLP breaks its ties.
     knn: int = 0
     knn_dims: int = 256
-    vote_power: float = 1.0
+    vote_power: float = 16.0
     seed: int = 0
 
 
