@@ -22,7 +22,7 @@ from mace_engine.errors import MaceError
 from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
 from mace_engine.localize.refine import RefineConfig
-from mace_engine.model.gate import without_memory
+from mace_engine.model.gate import memory_summary, without_memory
 from mace_engine.model.mapfile import SceneMap, load_map
 from mace_engine.precision import precision_name
 from mace_engine.train.balance import BalanceConfig
@@ -127,7 +127,7 @@ def _with_memoryless_gate(maps: dict[str, SceneMap], map_mb: dict[str, float]):
     """``maps`` plus, where the MACE map's gate has a retrieval memory (``--gate-knn``), the same map with the
     memory dropped (``MEMORYLESS``): the two rows then differ in routing alone, experts and MLP the same."""
     m = maps.get("MACE")
-    if m is None or m.gate is None or "memory_MR" not in m.gate["state_dict"]:
+    if m is None or m.gate is None or memory_summary(m.gate["state_dict"]) is None:
         return maps, map_mb
     bare = dataclasses.replace(m, gate={**m.gate, "state_dict": without_memory(m.gate["state_dict"])})
     return {**maps, MEMORYLESS: bare}, {**map_mb, MEMORYLESS: map_mb["MACE"]}
@@ -208,9 +208,8 @@ def _gate_memory(maps: dict[str, SceneMap]) -> dict:
     """The MACE map's gate memory, as its gate holds it: nearest samples voting (0: none, or no MACE map in the
     run) and the vote's power (None without a memory; 1 for the first memories, which did not record one)."""
     m = maps.get("MACE")
-    sd = m.gate["state_dict"] if m is not None and m.gate is not None else {}
-    power = float(sd.get("vote_power", 1.0)) if "memory_MR" in sd else None
-    return {"gate_knn": int(sd.get("knn", 0)), "gate_vote_power": power}
+    mem = memory_summary(m.gate["state_dict"]) if m is not None and m.gate is not None else None
+    return {"gate_knn": mem["knn"] if mem else 0, "gate_vote_power": mem["vote_power"] if mem else None}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -69,11 +69,9 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
 
 def _gate_memory(gate: dict | None) -> dict | None:
     """The gate's retrieval memory: samples, dimensions, neighbours voting, the vote's power (None: none)."""
-    sd = (gate or {}).get("state_dict", {})
-    if "memory_MR" not in sd:
-        return None
-    return {"samples": int(sd["memory_MR"].shape[0]), "dims": int(sd["memory_MR"].shape[1]), "knn": int(sd["knn"]),
-            "vote_power": float(sd.get("vote_power", 1.0))}  # the first memories had none: power 1
+    from mace_engine.model.gate import memory_summary  # torch: only where a map is read
+
+    return memory_summary((gate or {}).get("state_dict", {}))
 
 
 def _gate_text(s: dict) -> str:

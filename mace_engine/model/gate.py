@@ -157,18 +157,25 @@ def without_memory(sd: dict) -> dict:
     return {k: v for k, v in sd.items() if k not in MEMORY_KEYS}
 
 
+def memory_summary(sd: dict) -> dict | None:
+    """A gate state dict's retrieval memory: samples, dimensions, neighbours voting and the vote's power (1 for
+    the first memories, session 33's, which multiplied by the vote once and did not record a power); None: none."""
+    if "memory_MR" not in sd:
+        return None
+    M, R = tuple(sd["memory_MR"].shape)
+    return {"samples": M, "dims": R, "knn": int(sd["knn"]), "vote_power": float(sd.get("vote_power", 1.0))}
+
+
 def gate_from_state_dict(sd: dict) -> Gate:
     """The gate a map saved: VLAD on its words when the state dict has them (``words_WC``), else mean/std."""
     words_WC = sd.get("words_WC")
     D = sd["fc1.weight"].shape[1]
     W, C = (words_WC.shape[0], words_WC.shape[1]) if words_WC is not None else (0, D // 2)
-    M, R = tuple(sd["memory_MR"].shape) if "memory_MR" in sd else (0, 0)
-    knn = int(sd["knn"]) if "knn" in sd else 0
-    if M and "vote_power" not in sd:  # the first memories (session 33) multiplied by the vote once
-        sd = {**sd, "vote_power": torch.tensor(1.0)}
-    power = float(sd["vote_power"]) if M else 1.0
+    mem = memory_summary(sd) or {"samples": 0, "dims": 0, "knn": 0, "vote_power": 1.0}
+    sd = {**sd, "vote_power": torch.tensor(mem["vote_power"])} if mem["samples"] else sd
     g = Gate(GateConfig(channels=C, experts=sd["fc3.weight"].shape[0], hidden=sd["fc1.weight"].shape[0], words=W,
-                        memory=M, memory_dims=R, knn=knn, vote_power=power), words_WC)
+                        memory=mem["samples"], memory_dims=mem["dims"], knn=mem["knn"], vote_power=mem["vote_power"]),
+             words_WC)
     g.load_state_dict(sd)
     g.eval()
     return g
