@@ -270,6 +270,35 @@ def test_view_embeddings_are_the_gate_inputs_of_each_augmented_view():
     torch.testing.assert_close(emb_w[0], embed(feats[view_N == 0].float().T, None, words))
 
 
+def test_training_images_are_routed_without_their_own_memory_samples():
+    """A gate with a memory finds each mapping image (and its augmented views) in it; the mapping's routing
+    stats and figure skip an image's own samples, so they say how a photo taken there would be routed.
+    Here an image whose neighbours all name expert 0 carries target 2 (itself and its view): with its own
+    samples voting it goes to 2, without them to 0. ``_GateData.own_samples`` maps samples to images."""
+    from mace_engine.train.buffer import TrainingBuffer
+    from mace_engine.train.gate_training import GateTrainConfig
+    from mace_engine.train.mapping import _GateData
+
+    gen = torch.Generator().manual_seed(0)
+    centres_KD = 3 * torch.randn(3, 32, generator=gen)
+    target_S = torch.cat([torch.tensor([2, 2]), torch.arange(3).repeat_interleave(20)])
+    emb_SD = centres_KD[torch.cat([torch.tensor([0, 0]), target_S[2:]])] + 0.3 * torch.randn(62, 32, generator=gen)
+    emb_SD[1] = emb_SD[0] + 0.05 * torch.randn(32, generator=gen)  # a view: nearer its image than anything else
+    g = Gate(GateConfig(channels=16, experts=3, hidden=32))
+    g.remember(emb_SD, target_S, knn=2, dims=8, power=16.0)
+    skip_BM = torch.zeros(1, 62, dtype=torch.bool)
+    skip_BM[0, :2] = True  # sample 0 is the image, sample 1 its view
+    assert g.route(emb_SD[:1])[0].item() == 2 and g.route(emb_SD[:1], skip_BM)[0].item() == 0
+    torch.testing.assert_close(g.vote(emb_SD[:1], skip_BM), torch.tensor([[1.0, 0.0, 0.0]]))
+
+    view_N = torch.tensor([0] * 9 + [1] * 3 + [2] * 9)  # views of frames 0, 0, 1; view 1 too few cells
+    buf = TrainingBuffer(torch.randn(len(view_N), 16, generator=gen).half(), torch.zeros(len(view_N), 2), view_N,
+                         torch.zeros(3, 3, 4), torch.zeros(3, 3, 3), torch.tensor([0, 0, 1]))
+    data = _GateData([], buf, torch.zeros(2, 32), [torch.arange(9), torch.arange(12, 21)], GateTrainConfig(), None, None)
+    assert data.frame_S.tolist() == [0, 1, 0, 1]  # the two images, then views 0 (frame 0) and 2 (frame 1)
+    assert data.own_samples().tolist() == [[True, False, True, False], [False, True, False, True]]
+
+
 def test_expert_losses_in_chunks_equal_each_images_own_loss():
     """The gate's targets run all images' cells through each expert in chunks; every image's row must still
     be the mean reprojection loss over its own (sampled) cells, ``inf`` for an image without cells."""
@@ -314,6 +343,7 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert m.config["map"]["gate"]["augmented_views"] is True
     assert len(m.gate["targets"]) == len(m.scene["mapping_cameras"])  # the images' targets, not the views'
     r = m.stats["routing"]
+    assert r["own_samples_skipped"] is False  # no memory: nothing of its own to skip
     # the gate routes training frames to the expert that explains them best (or their own region)
     assert max(r["target_accuracy"], r["cluster_accuracy"]) > 0.9, r
     assert sum(m.stats["cluster_sizes"]) == len(m.scene["mapping_cameras"]) and min(m.stats["cluster_sizes"]) > 0
@@ -326,6 +356,25 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert info["experts"] == 2 and info["gate"] is True and info["gate_words"] == GateTrainConfig().words > 0
     assert m.gate["state_dict"]["words_WC"].shape == (GateTrainConfig().words, 64)  # the map holds its codebook
     assert f"VLAD on {GateTrainConfig().words} visual words" in mace("info", k2_map).stdout
+
+
+def test_mapping_with_gate_knn_keeps_a_memory_and_routes_training_images_without_it(tiny_scene, tmp_path):
+    """``mace map --gate-knn N --gate-vote-power P`` end to end (short budgets: this checks the path, not
+    accuracy): the map's gate remembers the mapping images and their augmented views, records N and P, and
+    its training-image routing stats are taken with each image's own samples skipped."""
+    from mace_engine.model.gate import memory_summary
+    from mace_engine.model.mapfile import load_map
+
+    out = tmp_path / "knn.mace"
+    mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "200", "--buffer", "60000", "--batch", "1280",
+         "--width", "128", "--gate-knn", "3", "--gate-vote-power", "4")
+    m = load_map(out)
+    frames = len(m.scene["mapping_cameras"])
+    mem = memory_summary(m.gate["state_dict"])
+    assert mem is not None and mem["samples"] > frames and (mem["knn"], mem["vote_power"]) == (3, 4.0)
+    r = m.stats["routing"]
+    assert r["own_samples_skipped"] is True and 0 <= r["target_accuracy"] <= 1 and sum(r["usage"]) == frames
+    assert np.bincount([c["expert"] for c in m.scene["mapping_cameras"]], minlength=2).tolist() == r["usage"]
 
 
 def test_a_map_whose_codebook_does_not_fit_its_gate_is_a_clear_error(k2_map, tmp_path):
@@ -376,6 +425,7 @@ def test_poker_and_mace_report_the_same_format(k2_map, tiny_scene, tmp_path):
     assert all(fp["inliers"] >= fg["inliers"] for fg, fp in zip(g["frames"], p["frames"]))
     assert all(f["experts_run"] == 1 and f["routed_expert"] == f["expert"] for f in g["frames"])
     assert all(f["experts_run"] == 2 for f in p["frames"])
+    assert all(f["gate_vote"] is None for f in g["frames"] + p["frames"])  # no memory, no vote
 
 
 def test_a_map_whose_gate_has_a_memory_saves_loads_and_localizes(k2_map, tiny_scene, tmp_path):
@@ -401,6 +451,8 @@ def test_a_map_whose_gate_has_a_memory_saves_loads_and_localizes(k2_map, tiny_sc
     mace("eval", tmp_path / "memory.mace", tiny_scene, "--json", tmp_path / "eval.json")
     frames_out = json.loads((tmp_path / "eval.json").read_text())["frames"]
     assert frames_out and all(f["experts_run"] == 1 and 0 < f["gate_confidence"] <= 1 for f in frames_out)
+    # the routed expert's share of the 3 nearest mapping images' vote: 0, 1/3-ish, 2/3-ish or 1
+    assert all(0 <= f["gate_vote"] <= 1 for f in frames_out) and max(f["gate_vote"] for f in frames_out) > 0.5
     # the bench puts the same map without its memory beside it: same experts, the MLP's routing alone
     (tmp_path / "maps").mkdir()
     (tmp_path / "memory.mace").rename(tmp_path / "maps" / "MACE.mace")

@@ -95,6 +95,7 @@ def mapping_config(args: argparse.Namespace):
     """A ``MapConfig`` from ``add_mapping_options``' arguments; every other field keeps its default."""
     import dataclasses
 
+    from mace_engine.model.gate import valid_vote_power
     from mace_engine.precision import bf16_from_precision
     from mace_engine.train.mapping import MapConfig
 
@@ -117,7 +118,7 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--gate-words must be >= 0, got {args.gate_words}")
     if args.gate_knn < 0:
         raise MaceError(f"--gate-knn must be >= 0, got {args.gate_knn}")
-    if not 0 <= args.gate_vote_power < float("inf"):
+    if not valid_vote_power(args.gate_vote_power):
         raise MaceError(f"--gate-vote-power must be finite and >= 0, got {args.gate_vote_power:g}")
     centres = getattr(args, "decoder_centres", d.decoder_centres)
     if centres < 1:

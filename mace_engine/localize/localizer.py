@@ -42,6 +42,9 @@ class LocalizeResult:
     experts_run: int = 1
     #: Keypoint refinement: ``{"refined": bool, "matches": int, "inliers": int}``; None when it did not run.
     refinement: dict | None = None
+    #: The routed expert's share of the gate memory's vote (0..1); None without a memory. At a high vote power
+    #: ``confidence`` is ~1 whatever the vote: this says how many of the nearest mapping samples agree.
+    vote_share: float | None = None
 
     def to_dict(self) -> dict:
         """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
@@ -50,7 +53,7 @@ class LocalizeResult:
                 "inlier_ratio": p.inlier_ratio, "expert": self.expert, "gate_confidence": self.confidence,
                 "reason": p.reason, "timings_ms": self.timings_ms,
                 "routed_expert": self.expert if self.routed is None else self.routed, "experts_run": self.experts_run,
-                "refinement": self.refinement}
+                "refinement": self.refinement, "gate_vote": self.vote_share}
 
 
 class Localizer:
@@ -89,10 +92,17 @@ class Localizer:
     def ranking(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[list[int], np.ndarray]:
         """The experts in the gate's order (most probable first) and its probabilities ``(K,)``; without a gate
         (a one-expert map) expert 0 with probability 1."""
+        order, probs_K, _ = self._gate_outputs(feats_Chw, keep_N)
+        return order, probs_K
+
+    def _gate_outputs(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None):
+        """``ranking``'s outputs and the memory's vote shares ``(K,)`` (None: no gate, or no memory)."""
         if self.gate is None:
-            return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0]
-        p_K = self.gate.probs(self.gate.embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None])[0]
-        return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy()
+            return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0], None
+        emb_1D = self.gate.embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None]
+        p_K = self.gate.probs(emb_1D)[0]
+        vote_K = self.gate.vote(emb_1D)[0].numpy() if self.gate.cfg.memory else None
+        return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy(), vote_K
 
     @torch.no_grad()
     def expert_points(self, feats_Chw: torch.Tensor, expert: int) -> torch.Tensor:
@@ -104,7 +114,7 @@ class Localizer:
     def predict(self, image_HW3: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, int, dict]:
         """Encoder features ``(C, h, w)``, the routed expert's scene coordinates per cell ``(h * w, 3)``
         (world frame, row-major over the cell grid), the expert index and stage timings (ms, with the
-        gate's confidence under ``"confidence"``)."""
+        gate's confidence under ``"confidence"`` and the routed expert's vote share, or None, under ``"vote"``)."""
         feats, _, pts_N3, order, timings = self._forward(image_HW3)
         return feats, pts_N3, order[0], timings
 
@@ -116,13 +126,13 @@ class Localizer:
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
         cells = self.cells(image_HW3, *feats.shape[1:])
         t1 = time.perf_counter()
-        order, probs_K = self.ranking(feats, cells[0] if self.gate else None)
-        conf = float(probs_K[order[0]])
+        order, probs_K, vote_K = self._gate_outputs(feats, cells[0] if self.gate else None)
+        conf, vote = float(probs_K[order[0]]), None if vote_K is None else float(vote_K[order[0]])
         t2 = time.perf_counter()
         pts_N3 = self.expert_points(feats, order[0])
         t3 = time.perf_counter()
         return feats, cells, pts_N3, order, {"encoder": 1e3 * (t1 - t0), "gate": 1e3 * (t2 - t1),
-                                             "head": 1e3 * (t3 - t2), "confidence": conf}
+                                             "head": 1e3 * (t3 - t2), "confidence": conf, "vote": vote}
 
     def cells(self, image_HW3: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
         """The cells PnP uses (bool over the row-major ``(h, w)`` grid: the textured ones, as in mapping) and
@@ -143,7 +153,7 @@ class Localizer:
         """``image_HW3`` at the map's working resolution with its K (OpenCV convention)."""
         t0 = time.perf_counter()
         feats, cells, pts_N3, order, timings = self._forward(image_HW3)  # cells: once, for every expert
-        conf = timings.pop("confidence")
+        conf, vote = timings.pop("confidence"), timings.pop("vote")
         t2 = time.perf_counter()
         routed = expert = order[0]
         self._refine_s, self._kps = 0.0, None
@@ -152,6 +162,7 @@ class Localizer:
         if self.routing == "all":
             others = order[1:]
             conf = float("nan") if others else conf  # Poker has no routed expert to be confident in
+            vote = None if others else vote
         else:
             res, refinement = self._refined(image_HW3, K_33, res)  # before any fallback: cheaper than an expert
             others = [] if res.localized else order[1:1 + self.fallback]
@@ -170,7 +181,7 @@ class Localizer:
         t3 = time.perf_counter()
         return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2 - self._refine_s),
                                             "refine": 1e3 * self._refine_s, "total": 1e3 * (t3 - t0)},
-                              conf, routed, run, refinement)
+                              conf, routed, run, refinement, vote)
 
     def _refined(self, image_HW3: np.ndarray, K_33: np.ndarray, res: PnPResult) -> tuple[PnPResult, dict | None]:
         """``res`` with its pose refined on the landmarks, or unchanged where the refinement does not hold (or

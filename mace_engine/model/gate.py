@@ -36,6 +36,13 @@ class GateConfig:
 
 
 MIN_EMBED_CELLS = 8
+
+
+def valid_vote_power(power: float) -> bool:
+    """A memory's vote power is finite and >= 0 (NaN is neither)."""
+    return 0 <= power < float("inf")
+
+
 #: Added to every expert's share of the memory's vote before it multiplies the MLP's probabilities: an expert
 #: none of the nearest samples names keeps a say where the MLP is sure of it.
 VOTE_FLOOR = 0.01
@@ -96,7 +103,7 @@ class Gate(nn.Module):
         Why: the MLP fits its training images (99.5 % of their targets on the large town) but routes the
         queries, seen from other angles and heights, less well (89 %); a vote of the nearest mapping images
         is place recognition, which is what the gate has to do (README, "The gate's memory")."""
-        if knn < 1 or dims < 1 or not 0 <= power < float("inf"):
+        if knn < 1 or dims < 1 or not valid_vote_power(power):
             raise ValueError(f"a gate memory needs knn >= 1, dims >= 1 and a finite power >= 0, got {knn}, {dims}, {power}")
         mean_D = emb_SD.float().mean(dim=0)
         x_SD = emb_SD.float() - mean_D
@@ -108,17 +115,21 @@ class Gate(nn.Module):
 
     def set_vote_power(self, power: float) -> None:
         """Weigh the memory's vote by ``power`` from now on (``remember``'s ``power``; needs a memory)."""
-        if not self.cfg.memory or not 0 <= power < float("inf"):
+        if not self.cfg.memory or not valid_vote_power(power):
             raise ValueError(f"a vote power needs a gate memory and a finite power >= 0, got {power}")
         self.vote_power.fill_(float(power))
         self.cfg = replace(self.cfg, vote_power=float(power))
 
     @torch.no_grad()
-    def vote(self, emb_BD: torch.Tensor) -> torch.Tensor:
+    def vote(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K) each expert's share of the similarity-weighted vote of the memory's ``knn`` samples nearest
-        each embedding (needs ``remember``)."""
+        each embedding (needs ``remember``); ``skip_BM`` (bool): memory samples that may not vote for that
+        embedding (a mapping image's own samples, for an honest routing of the mapping images)."""
         q_BR = F.normalize((emb_BD.float() - self.memory_mean_D) @ self.memory_basis_DR.float(), dim=1)
-        sim_Bn, idx_Bn = (q_BR @ self.memory_MR.float().T).topk(self.cfg.knn, dim=1)  # n = knn
+        sim_BM = q_BR @ self.memory_MR.float().T
+        if skip_BM is not None:
+            sim_BM = sim_BM.masked_fill(skip_BM, -1.0)  # below any cosine: the last to be picked, no vote (clamp)
+        sim_Bn, idx_Bn = sim_BM.topk(self.cfg.knn, dim=1)  # n = knn
         votes_BK = torch.zeros(len(emb_BD), self.cfg.experts).scatter_add_(
             1, self.memory_target_M[idx_Bn], sim_Bn.clamp(min=1e-6))  # a negative cosine is no vote
         return votes_BK / votes_BK.sum(dim=1, keepdim=True)
@@ -133,20 +144,21 @@ class Gate(nn.Module):
         return self.fc3(F.relu(self.fc2(x)))
 
     @torch.no_grad()
-    def route(self, emb_BD: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def route(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(expert index (B,), confidence (B,)): argmax and probability of ``probs``."""
-        conf, k = self.probs(emb_BD).max(dim=-1)
+        conf, k = self.probs(emb_BD, skip_BM).max(dim=-1)
         return k, conf
 
     @torch.no_grad()
-    def probs(self, emb_BD: torch.Tensor) -> torch.Tensor:
-        """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``) raised to
-        ``vote_power`` and renormalised: the routing order and confidence per expert."""
+    def probs(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``; ``vote``'s
+        ``skip_BM``) raised to ``vote_power`` and renormalised: the routing order and confidence per expert."""
         logp_BK = torch.log_softmax(self(emb_BD) + self.bias_K, dim=-1)
         if not self.cfg.memory:
             return logp_BK.exp()
+        vote_BK = self.vote(emb_BD, skip_BM)
         # in log space: a large power would underflow the floor's share (0.01 ** 16) next to a small probability
-        return torch.softmax(logp_BK + self.vote_power * torch.log(self.vote(emb_BD) + VOTE_FLOOR), dim=-1)
+        return torch.softmax(logp_BK + self.vote_power * torch.log(vote_BK + VOTE_FLOOR), dim=-1)
 
 
 MEMORY_KEYS = ("knn", "vote_power", "memory_mean_D", "memory_basis_DR", "memory_MR", "memory_target_M")

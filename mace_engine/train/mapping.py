@@ -223,8 +223,10 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
         gate.remember(gate_data.emb, target, cfg.gate.knn, cfg.gate.knn_dims, cfg.gate.vote_power)
     target = target[:len(frames)]  # the mapping images' own targets, for the stats and the map
     stats["gate_refit_s"] = time.perf_counter() - t
-    routed, conf = gate.route(emb)
-    stats["routing"] = {"target_accuracy": float((routed == target).float().mean()),
+    # with a memory, each image without its own samples' votes (it would find itself): as a photo taken there
+    routed, conf = gate.route(emb, gate_data.own_samples() if cfg.gate.knn else None)
+    stats["routing"] = {"own_samples_skipped": bool(cfg.gate.knn),
+                        "target_accuracy": float((routed == target).float().mean()),
                         "cluster_accuracy": float((routed.numpy() == labels).mean()),
                         "usage": np.bincount(routed.numpy(), minlength=K).tolist(),
                         "confidence_median": float(conf.median())}
@@ -255,11 +257,21 @@ class _GateData:
                  bf16: bool | None, words_WC: torch.Tensor | None):
         self.heads, self.buf, self.cfg, self.bf16, self.rows = heads, buf, cfg, bf16, list(rows_F)
         self.emb, self.words_WC = emb_FD, words_WC
+        self.frames = len(emb_FD)
+        self.frame_S = torch.arange(self.frames)  # the mapping image each sample comes from
         if cfg.augmented_views:
             rows_V = rows_per_view(buf)
             emb_V, idx = view_embeddings(buf, rows_V, words_WC)
             self.emb = torch.cat([emb_FD, emb_V])
             self.rows += [rows_V[v] for v in idx.tolist()]
+            self.frame_S = torch.cat([self.frame_S, torch.as_tensor(buf.frame_V)[idx].long()])
+
+    def own_samples(self) -> torch.Tensor:
+        """(F, S) bool: sample s comes from mapping image f (the image itself or one of its augmented views).
+        A gate with a memory of these samples routes each mapping image to its own target; skipping them
+        (``Gate.route``'s ``skip_BM``) routes it as a photo taken there would be, so the training-image
+        routing stats and the routing figure stay honest."""
+        return self.frame_S[None, :] == torch.arange(self.frames)[:, None]
 
     def targets(self, seed: int) -> torch.Tensor:
         """(F + V',) index of the expert with the lowest reprojection loss on each sample's cells."""
