@@ -201,10 +201,15 @@ def test_gate_memory_votes_for_the_nearest_samples_and_travels_in_the_state_dict
     assert g.route(query_QD[:1])[0].item() == 2  # ... at power 1: log(0.01 / 1.01) = -4.6 against 20
     g.set_vote_power(8.0)  # the vote weighed 8x: 8 x -4.6 = -37 against the bias's 20
     assert g.route(query_QD[:1])[0].item() == truth_Q[0].item()
+    # the confidence reported stays the product's (power 1), not the sharpened routing probability (~1)
+    k_Q, conf_Q = g.route(query_QD)
+    torch.testing.assert_close(conf_Q, g.probs(query_QD, power=1.0)[torch.arange(15), k_Q])
+    assert g.probs(query_QD)[0, k_Q[0]] > 0.99 > conf_Q[0]
     h = gate_from_state_dict(g.state_dict())
     assert h.cfg.vote_power == 8.0 and torch.equal(h.route(query_QD)[0], g.route(query_QD)[0])
     g.set_vote_power(0.0)  # the MLP alone
     torch.testing.assert_close(g.probs(query_QD), torch.softmax(g(query_QD) + g.bias_K, dim=-1))
+    torch.testing.assert_close(g.route(query_QD)[1], g.probs(query_QD).max(dim=1).values)  # power <= 1: as routed
     old_sd = {k: v for k, v in g.state_dict().items() if k != "vote_power"}  # session 33's memories: power 1
     assert gate_from_state_dict(old_sd).cfg.vote_power == 1.0
     with pytest.raises(ValueError, match="knn >= 1"):

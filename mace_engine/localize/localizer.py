@@ -37,7 +37,7 @@ class LocalizeResult:
     pnp: PnPResult
     expert: int  # the expert whose pose this is
     timings_ms: dict = field(default_factory=dict)  # encoder, gate, head, ransac, total
-    confidence: float = 1.0  # the gate's probability for the routed expert (1 with one expert)
+    confidence: float = 1.0  # the gate's confidence in the routed expert (``Gate.confidence``; 1 with one expert)
     routed: int | None = None  # the gate's first choice (None: same as ``expert``)
     experts_run: int = 1
     #: Keypoint refinement: ``{"refined": bool, "matches": int, "inliers": int}``; None when it did not run.
@@ -84,25 +84,28 @@ class Localizer:
 
     @torch.no_grad()
     def route(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[int, float]:
-        """(expert, the gate's confidence) from the statistics of the kept cells (``keep_N``; all if None)."""
-        order, probs = self.ranking(feats_Chw, keep_N)
-        return order[0], float(probs[order[0]])
+        """(expert, the gate's confidence in it) from the kept cells (``keep_N``; all if None)."""
+        order, _, conf, _ = self._gate_outputs(feats_Chw, keep_N)
+        return order[0], conf
 
     @torch.no_grad()
     def ranking(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None = None) -> tuple[list[int], np.ndarray]:
         """The experts in the gate's order (most probable first) and its probabilities ``(K,)``; without a gate
         (a one-expert map) expert 0 with probability 1."""
-        order, probs_K, _ = self._gate_outputs(feats_Chw, keep_N)
+        order, probs_K, _, _ = self._gate_outputs(feats_Chw, keep_N)
         return order, probs_K
 
     def _gate_outputs(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None):
-        """``ranking``'s outputs and the memory's vote shares ``(K,)`` (None: no gate, or no memory)."""
+        """``ranking``'s outputs, the gate's confidence in its first choice (``Gate.confidence``) and that
+        expert's share of the memory's vote (None: no gate, or no memory)."""
         if self.gate is None:
-            return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0], None
+            return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0], 1.0, None
         emb_1D = self.gate.embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None]
         p_K = self.gate.probs(emb_1D)[0]
-        vote_K = self.gate.vote(emb_1D)[0].numpy() if self.gate.cfg.memory else None
-        return [int(k) for k in torch.argsort(p_K, descending=True, stable=True)], p_K.numpy(), vote_K
+        order = [int(k) for k in torch.argsort(p_K, descending=True, stable=True)]
+        conf = float(self.gate.confidence(emb_1D, torch.tensor([order[0]]))[0])
+        vote = float(self.gate.vote(emb_1D)[0, order[0]]) if self.gate.cfg.memory else None
+        return order, p_K.numpy(), conf, vote
 
     @torch.no_grad()
     def expert_points(self, feats_Chw: torch.Tensor, expert: int) -> torch.Tensor:
@@ -126,8 +129,7 @@ class Localizer:
         feats = self.encoder(to_tensor(image_HW3)[None])[0]
         cells = self.cells(image_HW3, *feats.shape[1:])
         t1 = time.perf_counter()
-        order, probs_K, vote_K = self._gate_outputs(feats, cells[0] if self.gate else None)
-        conf, vote = float(probs_K[order[0]]), None if vote_K is None else float(vote_K[order[0]])
+        order, _, conf, vote = self._gate_outputs(feats, cells[0] if self.gate else None)
         t2 = time.perf_counter()
         pts_N3 = self.expert_points(feats, order[0])
         t3 = time.perf_counter()

@@ -145,20 +145,32 @@ class Gate(nn.Module):
 
     @torch.no_grad()
     def route(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(expert index (B,), confidence (B,)): argmax and probability of ``probs``."""
-        conf, k = self.probs(emb_BD, skip_BM).max(dim=-1)
-        return k, conf
+        """(expert index (B,), confidence (B,)): the argmax of ``probs`` and ``confidence`` in it."""
+        k_B = self.probs(emb_BD, skip_BM).argmax(dim=-1)
+        return k_B, self.confidence(emb_BD, k_B, skip_BM)
 
     @torch.no_grad()
-    def probs(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
+    def confidence(self, emb_BD: torch.Tensor, k_B: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,) the gate's confidence in expert ``k_B``: its probability under softmax(z + b) times the vote at
+        power min(``vote_power``, 1) (without a memory: softmax(z + b)), whatever power routes. At power 16 the
+        routing probability is ~1 for nearly every image and says little: on the large town's seed-0 map it
+        ranked the queries MACE localizes above those it fails with AUROC 0.63, the power-1 probability 0.80
+        (``scripts/gate_confidence_study.py``)."""
+        power = min(1.0, float(self.vote_power)) if self.cfg.memory else None
+        return self.probs(emb_BD, skip_BM, power).gather(1, k_B.long()[:, None]).squeeze(1)
+
+    @torch.no_grad()
+    def probs(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None,
+              power: float | None = None) -> torch.Tensor:
         """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``; ``vote``'s
-        ``skip_BM``) raised to ``vote_power`` and renormalised: the routing order and confidence per expert."""
+        ``skip_BM``) raised to ``vote_power`` (or ``power``) and renormalised: the routing order per expert."""
         logp_BK = torch.log_softmax(self(emb_BD) + self.bias_K, dim=-1)
         if not self.cfg.memory:
             return logp_BK.exp()
         vote_BK = self.vote(emb_BD, skip_BM)
+        power_ = self.vote_power if power is None else power
         # in log space: a large power would underflow the floor's share (0.01 ** 16) next to a small probability
-        return torch.softmax(logp_BK + self.vote_power * torch.log(vote_BK + VOTE_FLOOR), dim=-1)
+        return torch.softmax(logp_BK + power_ * torch.log(vote_BK + VOTE_FLOOR), dim=-1)
 
 
 MEMORY_KEYS = ("knn", "vote_power", "memory_mean_D", "memory_basis_DR", "memory_MR", "memory_target_M")
