@@ -56,13 +56,14 @@ def main() -> None:
             feats = loc.encoder(to_tensor(img)[None])[0]
             keep_N, _ = loc.cells(img, *feats.shape[1:])
             emb_1D = loc.gate.embed(feats, torch.from_numpy(keep_N))[None]
-            k = int(loc.gate.probs(emb_1D)[0].argmax())
+            r = loc.gate.readout(emb_1D)
+            k = int(r.probs_BK[0].argmax())
             if k != row["routed_expert"]:
                 raise SystemExit(f"{f.name}: routed to {k} here, {row['routed_expert']} in {args.bench_json}")
-            routing.append(float(loc.gate.probs(emb_1D)[0, k]))
+            routing.append(float(r.probs_BK[0, k]))
             mlp_conf.append(float(mlp.probs(emb_1D)[0, k]))
-            vote.append(float(loc.gate.vote(emb_1D)[0, k]))
-            conf.append(float(loc.gate.confidence(emb_1D, torch.tensor([k]))[0]))
+            vote.append(float(r.vote_BK[0, k]))
+            conf.append(float(r.confident_BK[0, k]))
             ok.append(row["localized"] and row["t_err_cm"] <= 25 and row["r_err_deg"] <= 2)
     ok = np.array(ok)
     print(f"{args.map}: {len(ok)} queries, {ok.sum()} within 25 cm / 2 deg ({args.row}); knn {loc.gate.cfg.knn}, "

@@ -205,6 +205,13 @@ def test_gate_memory_votes_for_the_nearest_samples_and_travels_in_the_state_dict
     k_Q, conf_Q = g.route(query_QD)
     torch.testing.assert_close(conf_Q, g.probs(query_QD, power=1.0)[torch.arange(15), k_Q])
     assert g.probs(query_QD)[0, k_Q[0]] > 0.99 > conf_Q[0]
+    # one readout (what a query asks of the gate) runs the MLP once and gives probs, confidence and vote alike
+    calls = []
+    hook = g.fc3.register_forward_hook(lambda *_: calls.append(1))
+    r = g.readout(query_QD)
+    hook.remove()
+    assert len(calls) == 1 and torch.equal(r.probs_BK, g.probs(query_QD)) and torch.equal(r.vote_BK, g.vote(query_QD))
+    torch.testing.assert_close(r.confidence(k_Q), conf_Q)
     h = gate_from_state_dict(g.state_dict())
     assert h.cfg.vote_power == 8.0 and torch.equal(h.route(query_QD)[0], g.route(query_QD)[0])
     g.set_vote_power(0.0)  # the MLP alone

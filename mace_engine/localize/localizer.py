@@ -101,10 +101,11 @@ class Localizer:
         if self.gate is None:
             return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0], 1.0, None
         emb_1D = self.gate.embed(feats_Chw, None if keep_N is None else torch.from_numpy(keep_N))[None]
-        p_K = self.gate.probs(emb_1D)[0]
+        r = self.gate.readout(emb_1D)  # one MLP pass and one vote for all four
+        p_K = r.probs_BK[0]
         order = [int(k) for k in torch.argsort(p_K, descending=True, stable=True)]
-        conf = float(self.gate.confidence(emb_1D, torch.tensor([order[0]]))[0])
-        vote = float(self.gate.vote(emb_1D)[0, order[0]]) if self.gate.cfg.memory else None
+        conf = float(r.confident_BK[0, order[0]])
+        vote = None if r.vote_BK is None else float(r.vote_BK[0, order[0]])
         return order, p_K.numpy(), conf, vote
 
     @torch.no_grad()

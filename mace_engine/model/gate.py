@@ -144,33 +144,66 @@ class Gate(nn.Module):
         return self.fc3(F.relu(self.fc2(x)))
 
     @torch.no_grad()
+    def readout(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> GateReadout:
+        """Everything routing and reporting need from one pass of the MLP and (with a memory) one vote: the
+        routing probabilities (``probs``), the confidence's probabilities and the vote (``vote``'s
+        ``skip_BM``)."""
+        logp_BK, vote_BK = self._logits_and_vote(emb_BD, skip_BM)
+        if vote_BK is None:
+            p_BK = logp_BK.exp()
+            return GateReadout(p_BK, p_BK, None)
+        power = float(self.vote_power)
+        p_BK = _times_vote(logp_BK, vote_BK, power)
+        return GateReadout(p_BK, p_BK if power <= 1 else _times_vote(logp_BK, vote_BK, 1.0), vote_BK)
+
+    @torch.no_grad()
     def route(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(expert index (B,), confidence (B,)): the argmax of ``probs`` and ``confidence`` in it."""
-        k_B = self.probs(emb_BD, skip_BM).argmax(dim=-1)
-        return k_B, self.confidence(emb_BD, k_B, skip_BM)
+        r = self.readout(emb_BD, skip_BM)
+        k_B = r.probs_BK.argmax(dim=-1)
+        return k_B, r.confidence(k_B)
 
     @torch.no_grad()
     def confidence(self, emb_BD: torch.Tensor, k_B: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
-        """(B,) the gate's confidence in expert ``k_B``: its probability under softmax(z + b) times the vote at
-        power min(``vote_power``, 1) (without a memory: softmax(z + b)), whatever power routes. At power 16 the
-        routing probability is ~1 for nearly every image and says little: on the large town's seed-0 map it
-        ranked the queries MACE localizes above those it fails with AUROC 0.63, the power-1 probability 0.80
-        (``scripts/gate_confidence_study.py``)."""
-        power = min(1.0, float(self.vote_power)) if self.cfg.memory else None
-        return self.probs(emb_BD, skip_BM, power).gather(1, k_B.long()[:, None]).squeeze(1)
+        """(B,) the gate's confidence in expert ``k_B``: see ``GateReadout.confident_BK``."""
+        return self.readout(emb_BD, skip_BM).confidence(k_B)
 
     @torch.no_grad()
     def probs(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None,
               power: float | None = None) -> torch.Tensor:
         """(B, K) softmax of the biased logits z + b, with a memory times its vote (+ ``VOTE_FLOOR``; ``vote``'s
         ``skip_BM``) raised to ``vote_power`` (or ``power``) and renormalised: the routing order per expert."""
-        logp_BK = torch.log_softmax(self(emb_BD) + self.bias_K, dim=-1)
-        if not self.cfg.memory:
+        logp_BK, vote_BK = self._logits_and_vote(emb_BD, skip_BM)
+        if vote_BK is None:
             return logp_BK.exp()
-        vote_BK = self.vote(emb_BD, skip_BM)
-        power_ = self.vote_power if power is None else power
-        # in log space: a large power would underflow the floor's share (0.01 ** 16) next to a small probability
-        return torch.softmax(logp_BK + power_ * torch.log(vote_BK + VOTE_FLOOR), dim=-1)
+        return _times_vote(logp_BK, vote_BK, float(self.vote_power) if power is None else power)
+
+    def _logits_and_vote(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None):
+        """log softmax(z + b) (B, K) and the memory's vote (B, K), or None without a memory."""
+        logp_BK = torch.log_softmax(self(emb_BD) + self.bias_K, dim=-1)
+        return logp_BK, (self.vote(emb_BD, skip_BM) if self.cfg.memory else None)
+
+
+@dataclass(frozen=True)
+class GateReadout:
+    """A batch of B images through the gate (``Gate.readout``), each quantity (B, K)."""
+    probs_BK: torch.Tensor  # routing probabilities: softmax(z + b) times the vote at ``vote_power``
+    # The confidence's: the same at power min(``vote_power``, 1) (without a memory: softmax(z + b)). At power 16
+    # the routing probability is ~1 for nearly every image and says little: on the large town's seed-0 map it
+    # ranked the queries MACE localizes above those it fails with AUROC 0.63, the power-1 probability 0.80
+    # (``scripts/gate_confidence_study.py``).
+    confident_BK: torch.Tensor
+    vote_BK: torch.Tensor | None  # each expert's share of the memory's vote; None: no memory
+
+    def confidence(self, k_B: torch.Tensor) -> torch.Tensor:
+        """(B,) the gate's confidence in expert ``k_B`` (B,)."""
+        return self.confident_BK.gather(1, k_B.long()[:, None]).squeeze(1)
+
+
+def _times_vote(logp_BK: torch.Tensor, vote_BK: torch.Tensor, power: float) -> torch.Tensor:
+    """softmax(log p + power * log(vote + VOTE_FLOOR)): the MLP's probabilities times the vote, renormalised;
+    in log space, since a large power would underflow the floor's share (0.01 ** 16) next to a small p."""
+    return torch.softmax(logp_BK + power * torch.log(vote_BK + VOTE_FLOOR), dim=-1)
 
 
 MEMORY_KEYS = ("knn", "vote_power", "memory_mean_D", "memory_basis_DR", "memory_MR", "memory_target_M")
