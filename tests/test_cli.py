@@ -14,12 +14,17 @@ def mace(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "mace_engine", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def test_help_on_every_subcommand():
+def test_help_on_every_subcommand(capsys):
+    """Each subcommand's help from the parser (in this process: a subprocess each, importing torch, cost 23 s
+    of CI), and the real entry point's once."""
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert {"synth", "info", "demo"} <= set(sub.choices)
     for name in sub.choices:
-        r = mace(name, "--help")
-        assert r.returncode == 0 and "usage: mace " + name in r.stdout
+        with pytest.raises(SystemExit) as exit_:
+            build_parser().parse_args([name, "--help"])
+        assert exit_.value.code == 0 and "usage: mace " + name in capsys.readouterr().out
+    r = mace("--help")
+    assert r.returncode == 0 and all(name in r.stdout for name in sub.choices)
 
 
 def test_info_json_contract_strecha():
