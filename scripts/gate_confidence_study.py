@@ -5,7 +5,7 @@
 - the routed expert's probability as routed (MLP x vote at the map's power);
 - the MLP's own probability for that expert, softmax(z + b) (the memory dropped);
 - ``gate_vote``: the routed expert's share of the nearest samples' vote;
-- ``gate_confidence`` (``Gate.confidence``): its probability at vote power min(P, 1), MLP x vote.
+- ``gate_confidence`` (``GateReadout.confident_BK``): its probability at vote power min(P, 1), MLP x vote.
 
     .venv/bin/python scripts/gate_confidence_study.py MAP.mace DATA BENCH.json [--row MACE]
 

@@ -37,7 +37,7 @@ class LocalizeResult:
     pnp: PnPResult
     expert: int  # the expert whose pose this is
     timings_ms: dict = field(default_factory=dict)  # encoder, gate, head, ransac, total
-    confidence: float = 1.0  # the gate's confidence in the routed expert (``Gate.confidence``; 1 with one expert)
+    confidence: float = 1.0  # the gate's confidence in the routed expert (``GateReadout.confidence``; 1: one expert)
     routed: int | None = None  # the gate's first choice (None: same as ``expert``)
     experts_run: int = 1
     #: Keypoint refinement: ``{"refined": bool, "matches": int, "inliers": int}``; None when it did not run.
@@ -96,7 +96,7 @@ class Localizer:
         return order, probs_K
 
     def _gate_outputs(self, feats_Chw: torch.Tensor, keep_N: np.ndarray | None):
-        """``ranking``'s outputs, the gate's confidence in its first choice (``Gate.confidence``) and that
+        """``ranking``'s outputs, the gate's confidence in its first choice (``GateReadout.confidence``) and that
         expert's share of the memory's vote (None: no gate, or no memory)."""
         if self.gate is None:
             return list(range(len(self.map.experts))), np.eye(len(self.map.experts))[0], 1.0, None

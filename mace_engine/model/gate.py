@@ -158,15 +158,11 @@ class Gate(nn.Module):
 
     @torch.no_grad()
     def route(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(expert index (B,), confidence (B,)): the argmax of ``probs`` and ``confidence`` in it."""
+        """(expert index (B,), confidence (B,)): the argmax of ``probs`` and the gate's confidence in it
+        (``GateReadout.confidence``)."""
         r = self.readout(emb_BD, skip_BM)
         k_B = r.probs_BK.argmax(dim=-1)
         return k_B, r.confidence(k_B)
-
-    @torch.no_grad()
-    def confidence(self, emb_BD: torch.Tensor, k_B: torch.Tensor, skip_BM: torch.Tensor | None = None) -> torch.Tensor:
-        """(B,) the gate's confidence in expert ``k_B``: see ``GateReadout.confident_BK``."""
-        return self.readout(emb_BD, skip_BM).confidence(k_B)
 
     @torch.no_grad()
     def probs(self, emb_BD: torch.Tensor, skip_BM: torch.Tensor | None = None,
