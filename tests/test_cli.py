@@ -17,11 +17,12 @@ def mace(*args, timeout=120):
 def test_help_on_every_subcommand(capsys):
     """Each subcommand's help from the parser (in this process: a subprocess each, importing torch, cost 23 s
     of CI), and the real entry point's once."""
-    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
     assert {"synth", "info", "demo"} <= set(sub.choices)
     for name in sub.choices:
         with pytest.raises(SystemExit) as exit_:
-            build_parser().parse_args([name, "--help"])
+            parser.parse_args([name, "--help"])
         assert exit_.value.code == 0 and "usage: mace " + name in capsys.readouterr().out
     r = mace("--help")
     assert r.returncode == 0 and all(name in r.stdout for name in sub.choices)
