@@ -367,7 +367,13 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     info = json.loads(mace("info", k2_map, "--json").stdout)
     assert info["experts"] == 2 and info["gate"] is True and info["gate_words"] == GateTrainConfig().words > 0
     assert m.gate["state_dict"]["words_WC"].shape == (GateTrainConfig().words, 64)  # the map holds its codebook
-    assert f"VLAD on {GateTrainConfig().words} visual words" in mace("info", k2_map).stdout
+    # each expert has its own region's decoder centres: info names every expert's count, not the first's
+    per_expert = [e.cfg.n_centres for e in m.experts]
+    assert info["decoder_centres_per_expert"] == per_expert and info["decoder_centres"] == max(per_expert)
+    text = mace("info", k2_map).stdout
+    assert f"VLAD on {GateTrainConfig().words} visual words" in text
+    assert (f"{per_expert[0]} decoder centre(s)" if len(set(per_expert)) == 1
+            else " / ".join(map(str, per_expert)) + " decoder centres") in text, text
 
 
 def test_mapping_with_gate_knn_keeps_a_memory_and_routes_training_images_without_it(tiny_scene, tmp_path):

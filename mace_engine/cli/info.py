@@ -50,13 +50,17 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
     from mace_engine.model.mapfile import load_map
 
     m = load_map(path)
-    h = m.experts[0]
+    h = m.experts[0]  # width and blocks: one config for every expert of a map
+    per_expert = [e.cfg.n_centres for e in m.experts]
     cams = m.scene.get("mapping_cameras", [])
     centres = [c["c2w"] for c in cams]
     pos = np.array(centres)[:, :3, 3] if centres else np.zeros((1, 3))
     return {"path": str(path), "file_mb": path.stat().st_size / 1e6, "encoder": m.encoder,
             "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,
-            "head_blocks": h.cfg.blocks, "decoder_centres": h.cfg.n_centres,
+            "head_blocks": h.cfg.blocks,
+            # each expert decodes over its own region's camera centres (at most one per 4 cameras), so the
+            # counts differ between experts; decoder_centres is the largest, the list gives every expert's
+            "decoder_centres": max(per_expert), "decoder_centres_per_expert": per_expert,
             "expert_mb": m.expert_bytes() / 1e6, "gate": m.gate is not None,
             "gate_words": int(m.gate["state_dict"]["words_WC"].shape[0]) if m.gate and "words_WC" in m.gate["state_dict"] else 0,
             "gate_memory": _gate_memory(m.gate),
@@ -72,6 +76,13 @@ def _gate_memory(gate: dict | None) -> dict | None:
     from mace_engine.model.gate import memory_summary  # torch: only where a map is read
 
     return memory_summary((gate or {}).get("state_dict", {}))
+
+
+def _centres_text(per_expert: list[int]) -> str:
+    """``50 decoder centre(s)``, or ``43 / 37 / 36 / 42 decoder centres`` where the experts differ."""
+    if len(set(per_expert)) == 1:
+        return f"{per_expert[0]} decoder centre(s)"
+    return " / ".join(str(n) for n in per_expert) + " decoder centres"
 
 
 def _gate_text(s: dict) -> str:
@@ -93,7 +104,7 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
     print(f"map      {s['path']} ({s['file_mb']:.1f} MB)\n"
           f"encoder  {s['encoder']['spec']} ({s['encoder']['channels']}-d)\n"
           f"experts  {s['experts']} x head width {s['head_width']}, {s['head_blocks']} block(s), "
-          f"{s['decoder_centres']} decoder centre(s), {s['expert_mb']:.1f} MB each; gate: {_gate_text(s)}\n"
+          f"{_centres_text(s['decoder_centres_per_expert'])}, {s['expert_mb']:.1f} MB each; gate: {_gate_text(s)}\n"
           f"refine   {s['landmarks']} landmarks" + (" (keypoint refinement)\n" if s["landmarks"] else
                                                      " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
