@@ -547,7 +547,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     kept = tmp_path / "maps"
     mace("bench", "localization", tiny_scene, "--experts", "2", "--variants", "ACE,MACE", "--iterations", "60",
          "--batch", "1024", "--width", "64", "--buffer", "30000", "--json", out, "--markdown", md, "--figure", png,
-         "--keep-maps", kept)
+         "--keep-maps", kept, "--seed", "2")
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
     assert (data["gate_knn"], data["gate_vote_power"]) == (0, None)  # the default gate has no memory
@@ -564,6 +564,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
             "pct_10cm_5deg", "pct_25cm_2deg", "pct_localized", "usage_max_over_min"}
     assert all(need <= r.keys() for r in rows.values())
     assert rows["ACE"]["experts"] == 1 and rows["MACE"]["experts"] == rows["Poker"]["experts"] == 2
+    assert all(r["seed"] == 2 for r in rows.values())  # each row names its map's training seed
     # Poker runs both experts, MACE one plus the gate: same map, about twice the weights per query
     assert rows["MACE"]["map_mb"] == rows["Poker"]["map_mb"]
     assert rows["MACE"]["active_mb"] < rows["Poker"]["active_mb"] < 2.1 * rows["MACE"]["active_mb"]
@@ -583,6 +584,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     rows2 = {r["method"]: r for r in data2["rows"]}
     assert set(rows2) == {"MACE", "Poker", "MACE + fallback", "MACE w/o refinement", "Poker w/o refinement"}
     assert (data2["width"], data2["iterations"], data2["experts"]) == (64, 60, 2)
+    assert all(r["seed"] == 2 for r in rows2.values())  # the maps' seed, not the command line's default 0
     for name in ("MACE", "Poker"):
         assert {k: rows2[name][k] for k in ("map_mb", "mapping_s", "median_t_cm", "pct_localized")} == \
             {k: rows[name][k] for k in ("map_mb", "mapping_s", "median_t_cm", "pct_localized")}

@@ -87,6 +87,7 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
             "pct_refined": 100.0 * float(np.mean([bool(f.get("refinement") and f["refinement"]["refined"])
                                                   for f in res["frames"]])),
             "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
+            "seed": m.config.get("map", {}).get("seed"),  # the map's training seed (--from-maps may mix maps)
             **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg", "pct_25cm_2deg",
                                  "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded")},
             "usage_max_over_min": _usage_ratio(res["frames"], K),
