@@ -576,6 +576,7 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert rows["MACE"]["active_mb"] <= fb["active_mb"] <= rows["Poker"]["active_mb"]
     assert fb["pct_localized"] >= rows["MACE"]["pct_localized"]
     assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "K = 2, training seed 2)" in md.read_text()
     # --from-maps evaluates the kept maps again without mapping: the same rows, the map's own settings
     again = tmp_path / "again.json"
     mace("bench", "localization", tiny_scene, "--variants", "MACE", "--from-maps", kept, "--fallback", "0",

@@ -109,8 +109,14 @@ def run_localization(args: argparse.Namespace) -> int:
                                   fallback=args.fallback, from_maps=args.from_maps)
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations of {data['batch']} cells, "
-                       f"width {data['width']}, K = {data['experts']})"))
+                       f"width {data['width']}, K = {data['experts']}, {_seeds_text(data['rows'])})"))
     return 0
+
+
+def _seeds_text(rows: list[dict]) -> str:
+    """The maps' training seeds, for the table's title: the data folder's name may carry the render's seed."""
+    seeds = sorted({"not recorded" if r["seed"] is None else str(r["seed"]) for r in rows})
+    return f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)}"
 
 
 def run_splat(args: argparse.Namespace) -> int:
