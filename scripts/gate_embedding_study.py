@@ -146,7 +146,7 @@ if map_gate.cfg.memory:  # a gate with a retrieval memory (--gate-knn): also the
         map_gate.set_vote_power(power)
         score(f"map's gate, vote power {power:g}", map_gate.probs(map_emb).argmax(1).numpy())
     map_gate.set_vote_power(mapped_power)
-for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (README, "The large town")
+for s in (1.0, 0.5, 0.0):  # how much of its routing the ALF-LB bias decides (docs/results/LOG.md, "The large town")
     score("map's gate" + (" w/o memory" if map_gate.cfg.memory else "") + ("" if s == 1 else f", z + {s:g} b"),
           (map_z + s * map_gate.bias_K).argmax(1).numpy())
 if args.map_only:

@@ -23,7 +23,7 @@ CLUSTER's buffer cells, and localizes every 8th of that region's mapping frames 
 nearest mapping camera lies in it. Prints one ``RESULT {json}`` line: % localized, % within 25 cm / 2 deg,
 % within 50 cm / 5 deg, medians (cm / deg) of RANSAC's poses before the guard, median inlier ratio. The
 buffer (2M cells, ~290 MB) is cached under ~/.cache/mace/region_sweep per texture threshold. docs/results/region_sweep_default.jsonl
-holds the runs quoted in the README. Without ``min_std`` every cell is used (the pre-filter behaviour).
+holds the runs quoted in the results log (docs/results/LOG.md). Without ``min_std`` every cell is used (the pre-filter behaviour).
 """
 import json, logging, sys, time
 from dataclasses import replace

@@ -38,6 +38,6 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
                        capture_output=True, text=True, timeout=3600)
     # Width 256, not the default 512: a quarter of the head's multiply-adds, 5 min instead of 17 on 2 AVX2
     # cores (float32), and on this scene within the accuracy test's bounds by 1.9x over 3 seeds, if somewhat
-    # worse than 512 (README, "Head width"); it also loads a non-default width.
+    # worse than 512 (docs/results/LOG.md, "Head width"); it also loads a non-default width.
     assert r.returncode == 0, r.stderr[-2000:]
     return out

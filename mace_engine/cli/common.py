@@ -83,8 +83,8 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                         f"its ties) (default {d.gate.vote_power:g})")
     p.add_argument("--balance-target", default=d.balance.target, choices=BALANCE_TARGETS,
                    help="MACE: the expert usage ALF-LB's bias steers toward: targets (each expert's share of the "
-                        "gate's training targets: regions of unequal size keep their share; README \"The large "
-                        f"town\") or uniform (1/K each, ALF-LB's rule as first stated); default {d.balance.target}")
+                        "gate's training targets: regions of unequal size keep their share; docs/results/LOG.md, "
+                        f"\"The large town\") or uniform (1/K each, ALF-LB's rule as first stated); default {d.balance.target}")
     p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="training precision: auto = bf16 autocast where the CPU has native bf16 (AMX / AVX-512 "
                         "BF16), else float32 (emulated bf16 measured 17x slower than float32 on an AVX2 CPU)")

@@ -3,7 +3,7 @@ XFeat keypoints, ``model.landmarks``).
 
 Why: an expert's scene coordinates are off by a structure its neighbouring cells share, which RANSAC
 cannot average out: on the default town the true points with 4 px of random noise put 98 % of the queries
-within 25 cm / 2 deg and the experts' points (6 px off) 51 % (README, "What the remaining error is"). The
+within 25 cm / 2 deg and the experts' points (6 px off) 51 % (docs/results/LOG.md, "What the remaining error is"). The
 triangulated keypoints are accurate (2.2 % median depth error) and sub-pixel in their views. With the
 expert's pose as the prior, the query's own XFeat keypoints are matched to the landmarks of the mapping
 frames nearest that pose, only among those that project within ``radius_px`` of the keypoint (guided

@@ -102,7 +102,7 @@ class Gate(nn.Module):
 
         Why: the MLP fits its training images (99.5 % of their targets on the large town) but routes the
         queries, seen from other angles and heights, less well (89 %); a vote of the nearest mapping images
-        is place recognition, which is what the gate has to do (README, "The gate's memory")."""
+        is place recognition, which is what the gate has to do (docs/results/LOG.md, "The gate's memory")."""
         if knn < 1 or dims < 1 or not valid_vote_power(power):
             raise ValueError(f"a gate memory needs knn >= 1, dims >= 1 and a finite power >= 0, got {knn}, {dims}, {power}")
         mean_D = emb_SD.float().mean(dim=0)

@@ -55,7 +55,7 @@ class Balancer:
     Why a share: the large town's K = 4 map (regions of 328 / 343 / 244 / 285 frames) ended its gate training
     with the bias at [-2.4, -2.5, +4.1, +0.8]; at the queries, less sure than the training images, the +4.1
     sent 42 of 120 to the smallest region's expert: 75.0 % within 25 cm / 2 deg on argmax(z + b), 85.8 % on
-    argmax(z) (``scripts/gate_embedding_study.py`` cache, README "The large town")."""
+    argmax(z) (``scripts/gate_embedding_study.py`` cache, docs/results/LOG.md "The large town")."""
 
     def __init__(self, bias_K: torch.Tensor, cfg: BalanceConfig, share_K: torch.Tensor | None = None):
         self.bias_K = bias_K

@@ -33,13 +33,13 @@ class LossConfig:
     #: to 3-90x their depth, consistent in every mapping view and wrong in every query. Views that do pin a
     #: depth outweigh 0.05 px per unit. One region's expert of the default town (1200 steps), its queries:
     #: 0 -> 65 / 62 cm (seeds 0 / 1), 0.02 -> 56, 0.05 -> 53 / 48, 0.1 -> 54, 0.2 -> 57 cm; region 1
-    #: 240 -> 34 cm (README, "Depth prior"). 0: ACE's loss.
+    #: 240 -> 34 cm (docs/results/LOG.md, "Depth prior"). 0: ACE's loss.
     depth_prior: float = 0.05
     #: Loss (px) per unit of relative depth error against a cell's triangulated target, where it has one
     #: (``train.triangulate``: keypoints of neighbouring mapping frames triangulated with the poses). The
     #: depth the views leave free was the default town's remaining error; one region's expert (1200 steps),
     #: its queries: 10 -> 36.9 cm, 40 -> 35.0 / 28.9 cm (seeds 0 / 1), 120 -> 38.7 cm, against 50.4 / 46.3 cm
-    #: without; the K = 4 map at 6000 iterations 49.6 -> 24.6 cm (README, "Triangulated depth targets").
+    #: without; the K = 4 map at 6000 iterations 49.6 -> 24.6 cm (docs/results/LOG.md, "Triangulated depth targets").
     #: 0: no term (ACE's loss plus the prior).
     triangulation: float = 40.0
 

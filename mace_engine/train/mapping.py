@@ -46,7 +46,8 @@ class MapConfig:
     # ACE's 512. On large walks ``--width 256 --iterations 8000`` is better at the same time (default town,
     # one region, equal time: 256 x 2400 steps 0.89 m train / 2.1 m query median vs 512 x 800 steps 2.8 m /
     # 3.3 m), but on the tiny scene at 1000 steps 256 was far less robust across renders (8.3 m vs 2.0 m),
-    # before feature noise and the texture filter; with them 1.7-2.6 m over 3 seeds vs 1.4-1.6 m (README, "Head width").
+    # before feature noise and the texture filter; with them 1.7-2.6 m over 3 seeds vs 1.4-1.6 m
+    # (docs/results/LOG.md, "Head width").
     width: int = 512
     blocks: int = 1
     buffer: BufferConfig = field(default_factory=BufferConfig)

@@ -4,7 +4,7 @@ neighbouring mapping frames and triangulated with the known poses.
 Why: the reprojection loss pins a cell's point to its pixel's ray but leaves the depth along the ray to
 whatever the other views of that point say, and an expert's views of one façade share their heading: on the
 default town the experts' query cells 5-10 m away sat at 1.2x their depth and cells beyond 40 m at 0.5x, a
-bias shared by a view's cells that PnP cannot average out (README, "What the remaining error is"). Two
+bias shared by a view's cells that PnP cannot average out (docs/results/LOG.md, "What the remaining error is"). Two
 views with a baseline pin a keypoint's depth directly. No depth sensor and no SfM: the poses are the
 capture's, the matches mutual nearest neighbours of XFeat's sparse descriptors kept only where they agree
 with the poses' epipolar geometry, and a keypoint's point is kept only where at least ``min_pairs``
@@ -42,7 +42,7 @@ class TriangulationConfig:
     min_pairs: int = 3             # neighbour pairs whose depths agree
     agree: float = 0.05            # relative depth spread counted as agreement
     #: > 0: a cell without a keypoint point takes the depth of the nearest one within this many pixels
-    #: (``spread_to_cells``). Off by default: one region's proxy only, not a full map (README, "Where the
+    #: (``spread_to_cells``). Off by default: one region's proxy only, not a full map (docs/results/LOG.md, "Where the
     #: depth bias lives").
     spread_px: float = 0.0
 
@@ -200,8 +200,9 @@ def spread_to_cells(points: FramePoints, K_33: np.ndarray, c2w_44: np.ndarray, h
     camera-frame depth.
 
     Why: an expert meets the depth targets it has and carries nothing of them over to the cells beside them
-    (README, "Where the depth bias lives"); the nearest keypoint's depth is wrong across depth edges (38 % of
-    such cells over 10 % at 8 px on the default town), and the loss's L1 fits the targets' median, not their tail."""
+    (docs/results/LOG.md, "Where the depth bias lives"); the nearest keypoint's depth is wrong across depth
+    edges (38 % of such cells over 10 % at 8 px on the default town), and the loss's L1 fits the targets'
+    median, not their tail."""
     if radius_px <= 0 or len(points.pixels_M2) == 0:
         return points
     h, w = -(-height_px // STRIDE), -(-width_px // STRIDE)
