@@ -69,6 +69,15 @@ def test_large_spec_walks_a_longer_route_as_densely_as_default():
         assert 0.55 < np.median(_first_pass_steps_m(spec)) < 0.65
 
 
+def test_denoise_prefilter_is_in_the_spec_only_where_it_is_not_the_default(tiny_scene):
+    """The tiny scene renders with OIDN's FAST prefilter (the suite's time); the towns keep Cycles' ACCURATE
+    default and a spec without the key, so their earlier renders (and the results made on them) still match."""
+    assert "denoise_prefilter" not in build_spec(PRESETS["default"], 0)
+    assert "denoise_prefilter" not in build_spec(PRESETS["large"], 0)
+    assert build_spec(PRESETS["tiny"], 0)["denoise_prefilter"] == "FAST"
+    assert json.loads((tiny_scene / "checks.json").read_text())["denoise_prefilter"] == "FAST"  # what Blender used
+
+
 def test_tiny_scene_renders_in_ace_layout(tiny_scene):
     cap = load_capture(tiny_scene)
     spec = json.loads((tiny_scene / "scene.json").read_text())

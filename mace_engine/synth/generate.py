@@ -1,6 +1,6 @@
 """``mace synth``: build a scene spec, render it with Blender in a child process, write the ACE layout.
 
-Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections),
+Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections, the denoise prefilter used),
 ``{train,test}/{rgb/*.png, depth/*.npy, poses/*.txt, calibration/*.txt}``. Written atomically: an
 interrupted run leaves the previous ``OUT`` as it was. Resumable: the frames render into ``.OUT.partial``
 beside it, which an interrupted or failed run keeps, and a rerun of the same spec renders only the frames

@@ -9,7 +9,9 @@ class Preset:
 
     ``blocks``: city blocks along x and y (each ``block_m`` square, streets ``street_m`` wide between and
     around them); ``districts``: how the block grid is cut into visually distinct districts (x, y).
-    Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel. The cameras walk
+    Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel, denoised by OIDN
+    with ``denoise_prefilter`` ("ACCURATE": the albedo and normal passes prefiltered first; "FAST":
+    denoised together with the colour, 0.6 s a frame less at 160x120 on 2 cores, images within 42 dB PSNR of ACCURATE's). The cameras walk
     the street serpentine (its first ``route_m`` metres when set) twice, ``n_map // 2`` frames a pass: ACE
     learns depth only from views that see the same surface with similar features, so frames are dense
     (0.35 m on tiny: consecutive frames share ~85 % of their view; at 1.4 m spacing one expert put points
@@ -28,6 +30,7 @@ class Preset:
     hfov_deg: float = 70.0
     block_m: float = 20.0
     street_m: float = 8.0
+    denoise_prefilter: str = "ACCURATE"
 
     @property
     def pitch_m(self) -> float:
@@ -39,9 +42,10 @@ class Preset:
 
 
 PRESETS = {
-    # Tests: two districts, 28 m of one street walked twice (0.35 m spacing), small frames (~2.5 min to render).
+    # Tests: two districts, 28 m of one street walked twice (0.35 m spacing), small frames (~2.5 min to render
+    # on 2 cores; the FAST prefilter takes 40 % off the suite's longest wait, docs/results/LOG.md, "A faster tiny render").
     "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=160, n_query=16, width=160, height=120, samples=8,
-                   route_m=28.0),
+                   route_m=28.0, denoise_prefilter="FAST"),
     # The demo scene: a 4 x 2 block town in four districts with 12 m streets; the cameras walk the first
     # 200 m of the street serpentine (a 128 m street, the 32 m one joining it to the next, 40 m of that)
     # twice, 0.6 m apart.

@@ -221,6 +221,7 @@ def setup_render(spec, depth_dir):
     sc.cycles.device = "CPU"
     sc.cycles.samples = spec["samples"]
     sc.cycles.use_denoising = True
+    sc.cycles.denoising_prefilter = spec.get("denoise_prefilter", "ACCURATE")  # older specs: Cycles' default
     sc.cycles.max_bounces = 3
     sc.cycles.seed = spec["seed"]
     sc.render.resolution_x, sc.render.resolution_y = spec["width"], spec["height"]
@@ -338,7 +339,8 @@ def main(argv):
             first_of_split[fr["split"]] = n_seen + 1
     os.rmdir(depth_tmp)
     with open(os.path.join(out_dir, "checks.json"), "w") as f:
-        json.dump({"blender_version": list(bpy.app.version), "render_s": time.time() - t0, "frames": checks}, f)
+        json.dump({"blender_version": list(bpy.app.version), "render_s": time.time() - t0,
+                   "denoise_prefilter": bpy.context.scene.cycles.denoising_prefilter, "frames": checks}, f)
 
 
 if __name__ == "__main__":

@@ -261,4 +261,6 @@ def build_spec(preset: Preset, seed: int) -> dict:
         "lamps": lamps, "streets": {"x": xs.tolist(), "y": ys.tolist(), "width": preset.street_m},
         "sun_direction": (sun / np.linalg.norm(sun)).tolist(),
         "frames": _trajectory(rng, preset, preset.n_map, "train") + _trajectory(rng, preset, preset.n_query, "test"),
+        # Only where it is not the renderer's default, so the specs (and caches) of earlier renders still match.
+        **({"denoise_prefilter": preset.denoise_prefilter} if preset.denoise_prefilter != "ACCURATE" else {}),
     }
