@@ -30,7 +30,7 @@ from mace_engine.train.triangulate import TriangulationConfig, triangulate_frame
 def add_landmarks(scene_map, capture) -> None:
     frames = capture.split("train")
     loaded = [load_frame_image(f, scene_map.short_side) for f in frames]
-    recorded = scene_map.config.get("map", {}).get("triangulation", {})
+    recorded = scene_map.map_config.get("triangulation", {})
     cfg = TriangulationConfig(**{k: v for k, v in recorded.items() if k in TriangulationConfig.__dataclass_fields__})
     c2ws_F44 = np.stack([f.c2w_44 for f in frames])
     scene_map.landmarks = Landmarks.from_frames(

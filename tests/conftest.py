@@ -34,10 +34,12 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("maps") / "tiny.mace"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "map", str(tiny_scene), "-o", str(out),
-                        "--iterations", "1000", "--buffer", "150000", "--short-side", "120", "--width", "256"],
+                        "--iterations", "700", "--buffer", "150000", "--short-side", "120", "--width", "256"],
                        capture_output=True, text=True, timeout=3600)
     # Width 256, not the default 512: a quarter of the head's multiply-adds, 5 min instead of 17 on 2 AVX2
     # cores (float32), and on this scene within the accuracy test's bounds by 1.9x over 3 seeds, if somewhat
-    # worse than 512 (docs/results/LOG.md, "Head width"); it also loads a non-default width.
+    # worse than 512 (docs/results/LOG.md, "Head width"); it also loads a non-default width. 700 iterations, not
+    # 1000: 219 -> 155-176 s, the queries over 3 seeds 81-88 % localized, 79-85 cm / 4.4-5.1 deg, within the
+    # accuracy test's bounds by 1.6x or more (docs/results/LOG.md, "A faster test suite").
     assert r.returncode == 0, r.stderr[-2000:]
     return out

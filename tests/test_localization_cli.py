@@ -57,8 +57,8 @@ def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):
 
 def test_tiny_map_localizes_most_queries(tiny_map, tiny_scene, tmp_path):
     """The query walk (1.2 m beside the mapping walk, looking 10 degrees further out) on a map trained for
-    1000 iterations at 160x120, width 256: loose bounds a random or broken map fails by far (measured:
-    87.5 % localized, median 1.65 m / 7.4 deg; batch 1280 at width 512: 69 %, unguarded 3.6 m / 8.1 deg)."""
+    700 iterations at 160x120, width 256: loose bounds a random or broken map fails by far (measured with the
+    keypoint refinement over training seeds 0-2: 81-88 % localized, median 79-85 cm / 4.4-5.1 deg)."""
     out = tmp_path / "eval.json"
     r = mace("eval", str(tiny_map), str(tiny_scene), "--split", "test", "--json", str(out))
     assert r.returncode == 0, r.stderr

@@ -27,9 +27,10 @@ def k2_map(tiny_scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("mace") / "k2.mace"
     # Batch 1280 and width 256: these tests check routing and formats, not accuracy, and a float32 step of
     # 5120 cells at width 512 takes ~1 s on 2 AVX2 cores (routing here: 100 % of training images to their
-    # best expert, 95.6 % to their cluster; 80 s on 2 AVX2 cores).
+    # best expert, 95.6 % to their cluster; 80 s on 2 AVX2 cores). The gate trains 600 steps, not 1800: 116 ->
+    # 76 s here, its training images still 100 % to their best expert and 97.5 % to their cluster.
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
-         "--width", "256")
+         "--width", "256", "--gate-iterations", "600")
     return out
 
 
@@ -385,8 +386,9 @@ def test_mapping_with_gate_knn_keeps_a_memory_and_routes_training_images_without
 
     out = tmp_path / "knn.mace"
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "200", "--buffer", "60000", "--batch", "1280",
-         "--width", "128", "--gate-knn", "3", "--gate-vote-power", "4")
+         "--width", "128", "--gate-knn", "3", "--gate-vote-power", "4", "--gate-iterations", "300")
     m = load_map(out)
+    assert m.map_config["gate"]["iterations"] == 300
     frames = len(m.scene["mapping_cameras"])
     mem = memory_summary(m.gate["state_dict"])
     assert mem is not None and mem["samples"] > frames and (mem["knn"], mem["vote_power"]) == (3, 4.0)
@@ -420,6 +422,10 @@ def test_gate_options_reach_the_config_and_reject_negatives(tiny_scene, tmp_path
     assert mapping_config(p.parse_args([])).gate.knn == GateTrainConfig().knn
     with pytest.raises(MaceError, match="--gate-knn must be >= 0"):
         mapping_config(p.parse_args(["--gate-knn", "-1"]))
+    assert mapping_config(p.parse_args(["--gate-iterations", "600"])).gate.iterations == 600
+    assert mapping_config(p.parse_args([])).gate.iterations == GateTrainConfig().iterations
+    with pytest.raises(MaceError, match="--gate-iterations must be >= 1"):
+        mapping_config(p.parse_args(["--gate-iterations", "0"]))
     assert mapping_config(p.parse_args(["--gate-vote-power", "4"])).gate.vote_power == 4.0
     assert mapping_config(p.parse_args([])).gate.vote_power == GateTrainConfig().vote_power == 16.0
     for bad in ("-1", "inf", "nan"):
@@ -547,9 +553,10 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     kept = tmp_path / "maps"
     mace("bench", "localization", tiny_scene, "--experts", "2", "--variants", "ACE,MACE", "--iterations", "60",
          "--batch", "1024", "--width", "64", "--buffer", "30000", "--json", out, "--markdown", md, "--figure", png,
-         "--keep-maps", kept, "--seed", "2")
+         "--keep-maps", kept, "--seed", "2", "--gate-iterations", "300")
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
+    assert data["gate_iterations"] == 300
     assert (data["gate_knn"], data["gate_vote_power"]) == (0, None)  # the default gate has no memory
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}

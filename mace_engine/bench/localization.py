@@ -87,7 +87,7 @@ def _row(label: str, loc: Localizer, m: SceneMap, map_mb: float, res: dict, capt
             "pct_refined": 100.0 * float(np.mean([bool(f.get("refinement") and f["refinement"]["refined"])
                                                   for f in res["frames"]])),
             "active_mb": active_mb(m, run_mean), "mapping_s": m.stats["mapping_s"],
-            "seed": m.config.get("map", {}).get("seed"),  # the map's training seed (--from-maps may mix maps)
+            "seed": m.map_config.get("seed"),  # the map's training seed (--from-maps may mix maps)
             **{k: s[k] for k in ("latency_ms_median", "median_t_cm", "median_r_deg", "pct_10cm_5deg", "pct_25cm_2deg",
                                  "pct_localized", "median_t_cm_unguarded", "median_r_deg_unguarded")},
             "usage_max_over_min": _usage_ratio(res["frames"], K),
@@ -185,7 +185,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
             "threads": torch.get_num_threads(), "iterations": cfg.train.iterations, "batch": cfg.train.batch,
-            "width": cfg.width, **_gate_memory(maps),
+            "width": cfg.width, **_gate_settings(maps),
             "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
             "frames": {k: v["frames"] for k, v in results.items()},
@@ -205,12 +205,14 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
 
 
-def _gate_memory(maps: dict[str, SceneMap]) -> dict:
-    """The MACE map's gate memory, as its gate holds it: nearest samples voting (0: none, or no MACE map in the
-    run) and the vote's power (None without a memory; 1 for the first memories, which did not record one)."""
+def _gate_settings(maps: dict[str, SceneMap]) -> dict:
+    """The MACE map's gate as built and as it holds its memory: its training steps (None: no MACE map in the run,
+    or a map from before they were recorded), nearest samples voting (0: no memory, or no MACE map) and the
+    vote's power (None without a memory; 1 for the first memories, which did not record one)."""
     m = maps.get("MACE")
     mem = memory_summary(m.gate["state_dict"]) if m is not None and m.gate is not None else None
-    return {"gate_knn": mem["knn"] if mem else 0, "gate_vote_power": mem["vote_power"] if mem else None}
+    return {"gate_iterations": None if m is None else m.map_config.get("gate", {}).get("iterations"),
+            "gate_knn": mem["knn"] if mem else 0, "gate_vote_power": mem["vote_power"] if mem else None}
 
 
 def plot_routing(m: SceneMap, mace_res: dict, nobal_res: dict, capture: Capture, path: Path) -> None:

@@ -73,6 +73,9 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
                         "of the mapping features); 0 = per-channel mean and std of the cells, the maps before "
                         f"(default {d.gate.words})")
+    p.add_argument("--gate-iterations", type=int, default=d.gate.iterations, metavar="N",
+                   help="MACE: the gate's training steps, before and after the joint phase (batch "
+                        f"{d.gate.batch} images or views; a few seconds on a town) (default {d.gate.iterations})")
     p.add_argument("--gate-knn", type=int, default=d.gate.knn, metavar="N",
                    help="MACE: the gate keeps a memory of its training samples (PCA of their embeddings) and "
                         "multiplies its probabilities by the vote of the N nearest; 0 = no memory "
@@ -116,6 +119,8 @@ def mapping_config(args: argparse.Namespace):
         raise MaceError(f"--blocks must be >= 0, got {args.blocks}")
     if args.gate_words < 0:
         raise MaceError(f"--gate-words must be >= 0, got {args.gate_words}")
+    if args.gate_iterations < 1:
+        raise MaceError(f"--gate-iterations must be >= 1, got {args.gate_iterations}")
     if args.gate_knn < 0:
         raise MaceError(f"--gate-knn must be >= 0, got {args.gate_knn}")
     if not valid_vote_power(args.gate_vote_power):
@@ -126,6 +131,6 @@ def mapping_config(args: argparse.Namespace):
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
                                overlap=args.overlap, triangulation=triangulation,
                                decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
-                               gate=dataclasses.replace(d.gate, words=args.gate_words, knn=args.gate_knn,
-                                                         vote_power=args.gate_vote_power),
+                               gate=dataclasses.replace(d.gate, iterations=args.gate_iterations, words=args.gate_words,
+                                                         knn=args.gate_knn, vote_power=args.gate_vote_power),
                                balance=dataclasses.replace(d.balance, target=args.balance_target))

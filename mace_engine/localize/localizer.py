@@ -71,7 +71,7 @@ class Localizer:
         self.routing = routing
         self.gate = gate_from_state_dict(scene_map.gate["state_dict"]) if scene_map.gate else None
         # Maps from before the texture filter have no such key: they used every cell.
-        self.min_cell_std = float(scene_map.config.get("map", {}).get("buffer", {}).get("min_cell_std", 0.0))
+        self.min_cell_std = float(scene_map.map_config.get("buffer", {}).get("min_cell_std", 0.0))
         self.refine = refine
         self._detector = None  # the keypoint detector, made on the first refinement
         self._refine_s = 0.0   # time spent refining in the current ``localize`` call
@@ -204,7 +204,7 @@ class Localizer:
         if self._detector is None:
             from mace_engine.encoders.keypoints import KeypointDetector
 
-            tri = self.map.config.get("map", {}).get("triangulation", {})  # detect as the mapping did
+            tri = self.map.map_config.get("triangulation", {})  # detect as the mapping did
             self._detector = KeypointDetector(**{k: v for k, v in (("top_k", tri.get("keypoints")),
                                                                   ("detection_threshold", tri.get("detection_threshold")))
                                                  if v is not None})

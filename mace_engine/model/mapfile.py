@@ -36,6 +36,12 @@ class SceneMap:
     gate: dict | None = None
     landmarks: Landmarks | None = None
 
+    @property
+    def map_config(self) -> dict:
+        """The ``MapConfig`` the map was built with, as saved (plain values; sections such as ``"buffer"`` or
+        ``"triangulation"`` are dicts); ``{}`` for maps from before it was recorded."""
+        return self.config.get("map", {})
+
     def expert_bytes(self) -> int:
         return sum(p.numel() * 2 for p in self.experts[0].parameters())  # stored in fp16
 

@@ -42,8 +42,8 @@ class Preset:
 
 
 PRESETS = {
-    # Tests: two districts, 28 m of one street walked twice (0.35 m spacing), small frames (~2.5 min to render
-    # on 2 cores; the FAST prefilter takes 40 % off the suite's longest wait, docs/results/LOG.md, "A faster tiny render").
+    # Tests: two districts, 28 m of one street walked twice (0.35 m spacing), small frames (~2.7 min to render on
+    # 2 cores; 0.72x ACCURATE's time with the FAST prefilter, docs/results/LOG.md, "A faster test suite").
     "tiny": Preset("tiny", blocks=(2, 1), districts=(2, 1), n_map=160, n_query=16, width=160, height=120, samples=8,
                    route_m=28.0, denoise_prefilter="FAST"),
     # The demo scene: a 4 x 2 block town in four districts with 12 m streets; the cameras walk the first
