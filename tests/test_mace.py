@@ -26,9 +26,9 @@ def mace(*args, timeout=1800):
 def k2_map(tiny_scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("mace") / "k2.mace"
     # Batch 1280 and width 256: these tests check routing and formats, not accuracy, and a float32 step of
-    # 5120 cells at width 512 takes ~1 s on 2 AVX2 cores (routing here: 100 % of training images to their
-    # best expert, 95.6 % to their cluster; 80 s on 2 AVX2 cores). The gate trains 600 steps, not 1800: 116 ->
-    # 76 s here, its training images still 100 % to their best expert and 97.5 % to their cluster.
+    # 5120 cells at width 512 takes ~1 s on 2 AVX2 cores. The gate trains 600 steps, not 1800 (its two
+    # trainings were half the map's time): 76 s on 2 AVX2 cores instead of 116, the training images still 100 %
+    # routed to their best expert, 97.5 % to their cluster (95.6 % at 1800).
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
          "--width", "256", "--gate-iterations", "600")
     return out

@@ -1,8 +1,8 @@
 """``mace synth``: build a scene spec, render it with Blender in a child process, write the ACE layout.
 
-Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections, the denoise prefilter used),
-``{train,test}/{rgb/*.png, depth/*.npy, poses/*.txt, calibration/*.txt}``. Written atomically: an
-interrupted run leaves the previous ``OUT`` as it was. Resumable: the frames render into ``.OUT.partial``
+Output (``OUT``): ``scene.json`` (the spec), ``checks.json`` (Blender's own ray casts and projections, the
+denoise prefilter used), ``{train,test}/{rgb/*.png, depth/*.npy, poses/*.txt, calibration/*.txt}``. Written
+atomically: an interrupted run leaves the previous ``OUT`` as it was. Resumable: the frames render into ``.OUT.partial``
 beside it, which an interrupted or failed run keeps, and a rerun of the same spec renders only the frames
 it lacks (the default town is an hour of CPU; a lost hour is worth the hidden folder).
 """

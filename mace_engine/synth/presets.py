@@ -10,8 +10,9 @@ class Preset:
     ``blocks``: city blocks along x and y (each ``block_m`` square, streets ``street_m`` wide between and
     around them); ``districts``: how the block grid is cut into visually distinct districts (x, y).
     Frames are rendered at ``width`` x ``height`` with ``samples`` Cycles samples per pixel, denoised by OIDN
-    with ``denoise_prefilter`` ("ACCURATE": the albedo and normal passes prefiltered first; "FAST":
-    denoised together with the colour, 0.6 s a frame less at 160x120 on 2 cores, images within 42 dB PSNR of ACCURATE's). The cameras walk
+    with ``denoise_prefilter`` ("ACCURATE": the albedo and normal passes prefiltered first; "FAST": denoised
+    together with the colour, 0.6 s a frame less at 160x120 on 2 cores, images within 42 dB PSNR of
+    ACCURATE's). The cameras walk
     the street serpentine (its first ``route_m`` metres when set) twice, ``n_map // 2`` frames a pass: ACE
     learns depth only from views that see the same surface with similar features, so frames are dense
     (0.35 m on tiny: consecutive frames share ~85 % of their view; at 1.4 m spacing one expert put points
