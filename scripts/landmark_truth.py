@@ -10,16 +10,17 @@ localized, within 25 cm / 2 deg and the median error (every map and set interlea
 Depths are planar (camera z), the capture's K at the depth maps' resolution, which must be the map's
 working resolution (the towns: 320x240 at short side 240).
 """
-import copy
+import dataclasses
 import sys
 
 import numpy as np
 
-from export.conventions import project_points
+from export.conventions import backproject_depth, project_points
 from mace_engine.data import load_capture
 from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.evaluate import evaluate_many
 from mace_engine.localize.localizer import Localizer
+from mace_engine.model.landmarks import Landmarks
 from mace_engine.model.mapfile import load_map
 
 
@@ -42,15 +43,12 @@ def exact_landmarks(lm, frames, edge_ratio: float = 1.03):
         a, b = u - x0, v - y0
         d_N = (d4_N4[:, 0] * (1 - a) * (1 - b) + d4_N4[:, 1] * a * (1 - b) + d4_N4[:, 2] * (1 - a) * b
                + d4_N4[:, 3] * a * b)
-        rays_N3 = np.linalg.solve(f.K_33, np.stack([u, v, np.ones_like(u)])).T
-        world_N3 = (rays_N3 * d_N[:, None]) @ f.c2w_44[:3, :3].T + f.c2w_44[:3, 3]
+        world_N3 = backproject_depth(f.K_33, f.c2w_44, uv_N2, d_N)
         rel_L[idx[ok]] = np.abs(z_N[ok] - d_N[ok]) / d_N[ok]
         P_L3[idx[ok]], keep_L[idx[ok]] = world_N3[ok], True
     sel = np.nonzero(keep_L)[0]
-    out = copy.deepcopy(lm)
-    out.points_L3 = P_L3[sel].astype(np.float32)
-    out.descriptors_LC, out.frame_L = lm.descriptors_LC[sel], lm.frame_L[sel]
-    return out, rel_L[sel]
+    return Landmarks(P_L3[sel].astype(np.float32), lm.descriptors_LC[sel], lm.frame_L[sel], lm.centres_F3,
+                     lm.axes_F3), rel_L[sel]
 
 
 def main(data: str, map_paths: list[str]) -> None:
@@ -60,12 +58,11 @@ def main(data: str, map_paths: list[str]) -> None:
     for path in map_paths:
         m = load_map(path)
         enc = enc or encoder_from_info(m.encoder)
-        exact = copy.copy(m)
-        exact.landmarks, rel = exact_landmarks(m.landmarks, frames)
+        exact_lm, rel = exact_landmarks(m.landmarks, frames)
         print(f"{path}: {len(rel)} of {len(m.landmarks)} landmarks off depth edges; their depth error median "
               f"{100 * np.median(rel):.2f} %, 90th percentile {100 * np.percentile(rel, 90):.2f} %", flush=True)
         locs[f"{path}, its landmarks"] = Localizer(m, enc)
-        locs[f"{path}, exact depths"] = Localizer(exact, enc)
+        locs[f"{path}, exact depths"] = Localizer(dataclasses.replace(m, landmarks=exact_lm), enc)
     for name, res in evaluate_many(locs, capture, "test").items():
         s = res["summary"]
         print(f"{name}: localized {s['pct_localized']:.1f} %, within 25 cm / 2 deg {s['pct_25cm_2deg']:.1f} %, "

@@ -75,7 +75,8 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                         f"(default {d.gate.words})")
     p.add_argument("--gate-iterations", type=int, default=d.gate.iterations, metavar="N",
                    help="MACE: the gate's training steps, before and after the joint phase (batch "
-                        f"{d.gate.batch} images or views; about 15 s per 1800 steps on 2 CPU cores) (default {d.gate.iterations})")
+                        f"{d.gate.batch} images or views; about 15 s per 1800 steps on 2 CPU cores) "
+                        f"(default {d.gate.iterations})")
     p.add_argument("--gate-knn", type=int, default=d.gate.knn, metavar="N",
                    help="MACE: the gate keeps a memory of its training samples (PCA of their embeddings) and "
                         "multiplies its probabilities by the vote of the N nearest; 0 = no memory "

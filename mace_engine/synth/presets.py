@@ -3,6 +3,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+#: Cycles' own default; a spec carries its preset's prefilter only where it is another (``spec.build_spec``).
+DEFAULT_DENOISE_PREFILTER = "ACCURATE"
+
+
 @dataclass(frozen=True)
 class Preset:
     """Size and sampling of a synthetic town.
@@ -31,7 +35,7 @@ class Preset:
     hfov_deg: float = 70.0
     block_m: float = 20.0
     street_m: float = 8.0
-    denoise_prefilter: str = "ACCURATE"
+    denoise_prefilter: str = DEFAULT_DENOISE_PREFILTER
 
     @property
     def pitch_m(self) -> float:

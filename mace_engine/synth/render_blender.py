@@ -221,7 +221,7 @@ def setup_render(spec, depth_dir):
     sc.cycles.device = "CPU"
     sc.cycles.samples = spec["samples"]
     sc.cycles.use_denoising = True
-    sc.cycles.denoising_prefilter = spec.get("denoise_prefilter", "ACCURATE")  # older specs: Cycles' default
+    sc.cycles.denoising_prefilter = spec.get("denoise_prefilter", "ACCURATE")  # older specs: Cycles' default (presets.py's; no engine import here)
     sc.cycles.max_bounces = 3
     sc.cycles.seed = spec["seed"]
     sc.render.resolution_x, sc.render.resolution_y = spec["width"], spec["height"]

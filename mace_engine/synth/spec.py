@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from mace_engine.synth.presets import Preset
+from mace_engine.synth.presets import DEFAULT_DENOISE_PREFILTER, Preset
 
 SPEC_VERSION = 4
 EYE_HEIGHT_M = 1.7
@@ -262,5 +262,6 @@ def build_spec(preset: Preset, seed: int) -> dict:
         "sun_direction": (sun / np.linalg.norm(sun)).tolist(),
         "frames": _trajectory(rng, preset, preset.n_map, "train") + _trajectory(rng, preset, preset.n_query, "test"),
         # Only where it is not the renderer's default, so the specs (and caches) of earlier renders still match.
-        **({"denoise_prefilter": preset.denoise_prefilter} if preset.denoise_prefilter != "ACCURATE" else {}),
+        **({"denoise_prefilter": preset.denoise_prefilter}
+           if preset.denoise_prefilter != DEFAULT_DENOISE_PREFILTER else {}),
     }
