@@ -2,7 +2,8 @@
 
 bf16 autocast is only fast where the CPU multiplies bf16 matrices natively (Intel AMX or AVX-512 BF16);
 elsewhere oneDNN emulates it. ``mace bench head-step`` (batch 5120, width 512, 2 cores), measured in one
-run per machine: with AMX, bf16 76 ms vs fp32 257 ms per step (3.4x faster); on an AVX2-only AMD EPYC,
+run per machine: with AMX, bf16 76 ms vs fp32 257 ms per step (3.4x faster); on an AMD EPYC with AVX-512
+BF16 and no AMX, 287 vs 605 ms (2.1x faster); on an AVX2-only AMD EPYC,
 bf16 16 s vs fp32 0.95 s (17x slower). So the default (``None``) is bf16 only where it is native.
 """
 from __future__ import annotations

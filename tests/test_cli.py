@@ -81,11 +81,13 @@ def test_bench_mapping_options_reach_every_map(bench):
     parser = build_parser()
     knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
              "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3", "--depth-prior", "0",
-             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "uniform"]
+             "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "uniform",
+             "--subpixel", "parabola"]
     if bench == "localization":  # `bench core` compares its own --centres list
         knobs += ["--decoder-centres", "16"]
     cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
     assert cfg.triangulation.spread_px == 8.0 and MapConfig().triangulation.spread_px == 0.0
+    assert cfg.triangulation.subpixel == "parabola" != MapConfig().triangulation.subpixel
     assert cfg.overlap == 0.5 and cfg.blocks == 2 and cfg.decoder_centres == (16 if bench == "localization" else MapConfig().decoder_centres)
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
     assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5

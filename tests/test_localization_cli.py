@@ -26,6 +26,7 @@ def test_info_on_a_map(tiny_map):
     from mace_engine.precision import bf16_is_native
 
     assert ("700 iterations in bf16" if bf16_is_native() else "700 iterations in float32") in r.stdout, r.stdout
+    assert "(keypoint refinement, softargmax sub-pixel keypoints)" in r.stdout, r.stdout
     s = json.loads(mace("info", str(tiny_map), "--json").stdout)
     # 50 centres asked, at most one per 4 cameras: the tiny scene's 160 mapping cameras give 40
     assert s["experts"] == 1 and s["decoder_centres"] == 40 and s["short_side"] == 120

@@ -25,6 +25,7 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
 
     Defaults are ``MapConfig()``'s; ``--short-side`` and ``--feature-noise`` default to None (chosen from the
     capture when the map is built)."""
+    from mace_engine.encoders.keypoints import SUBPIXEL_METHODS
     from mace_engine.precision import PRECISIONS
     from mace_engine.train.balance import BALANCE_TARGETS
     from mace_engine.train.mapping import MapConfig
@@ -58,6 +59,10 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
     p.add_argument("--spread-targets", type=float, default=d.triangulation.spread_px, metavar="PX",
                    help="cells without a triangulated keypoint take the depth of the nearest one within PX pixels "
                         f"(0 = off; default {d.triangulation.spread_px:g})")
+    p.add_argument("--subpixel", default=d.triangulation.subpixel, choices=SUBPIXEL_METHODS,
+                   help="the keypoints' sub-pixel fit on XFeat's heatmap, for the triangulation and (recorded in the "
+                        "map) the localizer's refinement: none = XFeat's integer peaks, parabola, softargmax = the "
+                        f"heatmap-weighted mean over 3x3 pixels (default {d.triangulation.subpixel})")
     p.add_argument("--no-landmarks", action="store_true",
                    help="do not keep the triangulated keypoints in the map (smaller map; the localizer then has no "
                         "keypoint refinement)")
@@ -113,7 +118,7 @@ def mapping_config(args: argparse.Namespace):
                                  min_cell_std=args.min_cell_std)  # build_map never upsamples past the photos
     if args.spread_targets < 0:
         raise MaceError(f"--spread-targets must be >= 0, got {args.spread_targets:g}")
-    triangulation = dataclasses.replace(d.triangulation, spread_px=args.spread_targets)
+    triangulation = dataclasses.replace(d.triangulation, spread_px=args.spread_targets, subpixel=args.subpixel)
     if args.overlap < 0:
         raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
     if args.blocks < 0:

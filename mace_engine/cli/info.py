@@ -105,12 +105,18 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"encoder  {s['encoder']['spec']} ({s['encoder']['channels']}-d)\n"
           f"experts  {s['experts']} x head width {s['head_width']}, {s['head_blocks']} block(s), "
           f"{_centres_text(s['decoder_centres_per_expert'])}, {s['expert_mb']:.1f} MB each; gate: {_gate_text(s)}\n"
-          f"refine   {s['landmarks']} landmarks" + (" (keypoint refinement)\n" if s["landmarks"] else
-                                                     " (no keypoint refinement)\n") +
+          f"refine   {s['landmarks']} landmarks" + (f" (keypoint refinement{_subpixel_text(s['config'])})\n"
+                                                     if s["landmarks"] else " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
           f"{s['unit']}; working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}")
     return 0
+
+
+def _subpixel_text(config: dict) -> str:
+    """``, softargmax sub-pixel keypoints`` where the map's triangulation fitted its keypoints' peaks."""
+    method = config.get("map", {}).get("triangulation", {}).get("subpixel", "none")
+    return "" if method == "none" else f", {method} sub-pixel keypoints"
 
 
 def _training_line(config: dict) -> str:

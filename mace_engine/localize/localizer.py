@@ -205,8 +205,10 @@ class Localizer:
             from mace_engine.encoders.keypoints import KeypointDetector
 
             tri = self.map.map_config.get("triangulation", {})  # detect as the mapping did
+            subpixel = self.refine.subpixel if self.refine.subpixel is not None else tri.get("subpixel")
             self._detector = KeypointDetector(**{k: v for k, v in (("top_k", tri.get("keypoints")),
-                                                                  ("detection_threshold", tri.get("detection_threshold")))
+                                                                  ("detection_threshold", tri.get("detection_threshold")),
+                                                                  ("subpixel", subpixel))
                                                  if v is not None})
         if self._kps is None:  # once per image, however many experts' poses are refined
             self._kps = self._detector(image_HW3)

@@ -45,6 +45,8 @@ class RefineConfig:
     #: median 4.1 -> 3.9 cm, +9 ms a query (``scripts/keypoint_refine.py MAP DATA --rematch 0,1``).
     rematch_passes: int = 1
     rematch_px: float = 8.0
+    #: The query keypoints' sub-pixel fit (``keypoints.SUBPIXEL_METHODS``); None: as the map's triangulation.
+    subpixel: str | None = None
 
 
 @dataclass(frozen=True)

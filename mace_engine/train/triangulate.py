@@ -32,6 +32,11 @@ log = logging.getLogger(__name__)
 class TriangulationConfig:
     keypoints: int = TOP_K         # XFeat's top-k per frame
     detection_threshold: float = DETECTION_THRESHOLD  # XFeat's (its default): ~750 keypoints on a 320x240 town frame
+    #: The keypoints' sub-pixel fit (``keypoints.SUBPIXEL_METHODS``), here and in the localizer's refinement (the
+    #: map records it; maps without the key detect as before, "none"). "softargmax" on the default town's seed-0
+    #: maps: median 3.89 -> 3.37 cm (MACE), 4.03 -> 3.74 cm (ACE), 0.145 -> 0.119 deg (docs/results/LOG.md,
+    #: "Sub-pixel keypoints").
+    subpixel: str = "softargmax"
     neighbours: int = 16           # mapping frames matched against each frame (nearest centres)
     far_neighbours: int = 0        # more, at ranks 1.5-4x ``neighbours``: wider baselines for far points
     max_view_angle_deg: float = 60.0  # between optical axes of a pair
@@ -60,8 +65,8 @@ class FramePoints:
 def detect(images_HW3: list[np.ndarray], cfg: TriangulationConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """XFeat keypoints ``(N, 2)`` (pixels) and unit descriptors ``(N, 64)``, float16 (256 KB a frame at
     float32 would be 2.6 GB for 10k frames), per image; ``cfg.keypoints`` and ``cfg.detection_threshold``
-    set how many."""
-    detector = KeypointDetector(cfg.keypoints, cfg.detection_threshold)
+    set how many, ``cfg.subpixel`` their sub-pixel fit."""
+    detector = KeypointDetector(cfg.keypoints, cfg.detection_threshold, cfg.subpixel)
     out = []
     with Progress("keypoints", len(images_HW3)) as bar:
         for i, im in enumerate(images_HW3):

@@ -1,0 +1,128 @@
+"""XFeat's keypoints as the mapping and the localizer detect them: the detection is XFeat's own, step for
+step, and the sub-pixel fit moves only the pixels, toward where the keypoints really are (real XFeat)."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mace_engine.encoders.keypoints import SUBPIXEL_METHODS, KeypointDetector, subpixel_offsets
+
+
+def _blob_HW(cx: float, cy: float, H: int = 24, W: int = 32) -> torch.Tensor:
+    y, x = torch.meshgrid(torch.arange(H).float(), torch.arange(W).float(), indexing="ij")
+    return torch.exp(-((x - cx) ** 2 + (y - cy) ** 2) / 2.0)
+
+
+@pytest.mark.parametrize("method", ["parabola", "softargmax"])
+def test_subpixel_offsets_point_from_the_integer_peak_to_the_true_one(method):
+    at = torch.tensor([[10, 7]])
+    np.testing.assert_allclose(subpixel_offsets(_blob_HW(10, 7), at, method).numpy(), 0, atol=1e-6)
+    dx, dy = subpixel_offsets(_blob_HW(10.3, 6.8), at, method)[0].tolist()
+    assert 0.1 < dx <= 0.5 and -0.5 <= dy < -0.1, (dx, dy)  # toward the peak, never past the next pixel
+    edge = subpixel_offsets(_blob_HW(0.2, 23.0), torch.tensor([[0, 23]]), method)  # the border replicates
+    assert torch.isfinite(edge).all() and edge.abs().max() <= 0.5
+    assert subpixel_offsets(_blob_HW(10.3, 6.8), at, "none").abs().max() == 0
+    with pytest.raises(ValueError, match="subpixel"):
+        subpixel_offsets(_blob_HW(10, 7), at, "quadratic")
+    with pytest.raises(ValueError, match="subpixel"):
+        KeypointDetector(subpixel="quadratic")
+
+
+def _texture_HW3(seed: int, H: int = 960, W: int = 1280) -> np.ndarray:
+    """Grey band-limited noise (two octaves, bicubic) at 4x the detection resolution: blobs and corners at
+    every sub-pixel position, as photos have them (random polygons give XFeat fewer, blunter peaks)."""
+    rng = np.random.default_rng(seed)
+    coarse, fine = (cv2.resize(rng.normal(0, 1, (H // f, W // f)).astype(np.float32), (W, H),
+                               interpolation=cv2.INTER_CUBIC) for f in (16, 4))
+    grey = np.clip(128 + 50 * coarse + 25 * fine, 0, 255).astype(np.uint8)
+    return np.dstack([grey, grey, grey])
+
+
+def _keypoint_errors(det: KeypointDetector, full_HW3: np.ndarray, H_33: np.ndarray, s: float) -> np.ndarray:
+    """Distance from each keypoint of the reduced photo, sent through the known homography ``H_33`` (full
+    resolution pixels), to the nearest keypoint of the reduced warped photo (within 1.5 px)."""
+    h, w = full_HW3.shape[:2]
+    size = (round(w / s), round(h / s))
+    a = cv2.resize(full_HW3, size, interpolation=cv2.INTER_AREA)
+    b = cv2.resize(cv2.warpPerspective(full_HW3, H_33, (w, h), flags=cv2.INTER_CUBIC), size,
+                   interpolation=cv2.INTER_AREA)
+    ka, kb = det(a)[0], det(b)[0]
+    p = np.c_[(ka + 0.5) * s - 0.5, np.ones(len(ka))] @ H_33.T  # reduced pixel x <-> full (x + 0.5) s - 0.5
+    pred = (p[:, :2] / p[:, 2:] + 0.5) / s - 0.5
+    pred = pred[((pred > 4) & (pred < np.array(size) - 5)).all(1)]
+    d = np.sqrt(((pred[:, None] - kb[None]) ** 2).sum(-1)).min(1)
+    return d[d <= 1.5]
+
+
+def test_subpixel_keypoints_sit_nearer_where_a_known_homography_sends_them():
+    """Two views of a textured plane (one warped by a known homography, both reduced 4x by area): the
+    keypoints' nearest detections lie nearer the homography's prediction with the fit (here median 0.74 px
+    without, 0.62 "parabola", 0.55 "softargmax"; on photos, Strecha and fox, 0.74 / 0.64 / 0.59 px:
+    scripts/keypoint_subpixel.py)."""
+    rng = np.random.default_rng(0)
+    dets = {m: KeypointDetector(subpixel=m) for m in SUBPIXEL_METHODS}
+    errs = {m: [] for m in dets}
+    for seed in range(2):
+        im = _texture_HW3(seed)
+        a, sc = np.radians(rng.uniform(-8, 8)), rng.uniform(0.9, 1.1)
+        c = np.array([[1, 0, -640], [0, 1, -480], [0, 0, 1.0]])
+        R = np.array([[sc * np.cos(a), -sc * np.sin(a), rng.uniform(-3, 3)],
+                      [sc * np.sin(a), sc * np.cos(a), rng.uniform(-3, 3)], [0, 0, 1]])
+        H = np.linalg.inv(c) @ R @ c
+        for m, det in dets.items():
+            errs[m].append(_keypoint_errors(det, im, H, 4.0))
+    med = {m: float(np.median(np.concatenate(e))) for m, e in errs.items()}
+    assert min(len(np.concatenate(e)) for e in errs.values()) > 300, {m: len(np.concatenate(e)) for m, e in errs.items()}
+    assert med["softargmax"] < 0.85 * med["none"] and med["parabola"] < 0.95 * med["none"], med
+
+
+def test_detection_is_xfeats_own_and_the_fit_moves_only_the_pixels(tiny_scene: Path):
+    from mace_engine.data import load_capture
+    from mace_engine.data.images import load_frame_image
+
+    image, _ = load_frame_image(load_capture(tiny_scene).split("train")[0], None)
+    det = KeypointDetector()
+    x = torch.from_numpy(image).permute(2, 0, 1).float()[None] / 255.0
+    ref = det.xfeat.detectAndCompute(x, top_k=det.top_k, detection_threshold=det.threshold)[0]
+    kp, desc = det(image)
+    assert len(kp) > 50
+    np.testing.assert_array_equal(kp, ref["keypoints"].numpy().astype(np.float64))
+    np.testing.assert_array_equal(desc, ref["descriptors"].numpy().astype(np.float16))
+    H, W = image.shape[:2]
+    r = np.array([W / (W // 32 * 32), H / (H // 32 * 32)])  # XFeat detects at multiples of 32
+    for m in ("parabola", "softargmax"):
+        kp_m, desc_m = KeypointDetector(subpixel=m)(image)
+        np.testing.assert_array_equal(desc_m, desc)
+        moved = np.abs(kp_m - kp)
+        assert (moved <= 0.5 * r + 0.5 * (r - 1) + 1e-4).all() and moved.mean() > 0.05, moved.max(0)
+
+
+def test_the_localizer_detects_as_the_map_was_triangulated_unless_told(tiny_map: Path, tiny_scene: Path):
+    """The map records its triangulation's sub-pixel fit; the refinement's query keypoints use it, or
+    ``RefineConfig.subpixel`` where set (scripts/subpixel_pose.py compares the two on one map)."""
+    from mace_engine.data import load_capture
+    from mace_engine.data.images import load_frame_image
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.localize.refine import RefineConfig
+    from mace_engine.model.mapfile import load_map
+
+    m = load_map(tiny_map)
+    assert m.map_config["triangulation"]["subpixel"] == "softargmax"  # the default
+    images = [load_frame_image(f, m.short_side) for f in load_capture(tiny_scene).split("test")]
+    enc = encoder_from_info(m.encoder)
+    old = dataclasses.replace(m, config={**m.config, "map": {k: v for k, v in m.map_config.items()
+                                                              if k != "triangulation"}})
+    for mp, refine, want in ((m, RefineConfig(), "softargmax"), (m, RefineConfig(subpixel="none"), "none"),
+                             (old, RefineConfig(), "none")):  # a map from before the key: XFeat's integer peaks
+        loc = Localizer(mp, enc, refine=refine)
+        for image, K in images:  # the detector is made on the first refinement (a frame with a RANSAC pose)
+            loc.localize(image, K)
+            if loc._detector is not None:
+                break
+        assert loc._detector is not None and loc._detector.subpixel == want
