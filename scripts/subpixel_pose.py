@@ -25,14 +25,19 @@ from mace_engine.train.buffer import load_images
 from mace_engine.train.triangulate import TriangulationConfig, triangulate_frames
 
 
-def landmarks_with(m, frames, method: str) -> Landmarks:
+def landmarks_with(m, frames, method: str, cache: dict) -> Landmarks:
+    """The map's triangulation re-run with ``method``; maps of one capture with the same settings and working
+    resolution (an ACE and a MACE map) share one run in ``cache``."""
     fields = {f.name for f in dataclasses.fields(TriangulationConfig)}
     cfg = TriangulationConfig(**{k: v for k, v in m.map_config.get("triangulation", {}).items() if k in fields})
     cfg = dataclasses.replace(cfg, subpixel=method)
-    images = load_images(frames, m.short_side)
-    c2ws_F44 = np.stack([f.c2w_44 for f in frames])
-    points = triangulate_frames([im for im, _, _ in images], [K for _, K, _ in images], c2ws_F44, cfg)
-    return Landmarks.from_frames(points, c2ws_F44)
+    key = (m.short_side, cfg)
+    if key not in cache:
+        images = load_images(frames, m.short_side)
+        c2ws_F44 = np.stack([f.c2w_44 for f in frames])
+        points = triangulate_frames([im for im, _, _ in images], [K for _, K, _ in images], c2ws_F44, cfg)
+        cache[key] = Landmarks.from_frames(points, c2ws_F44)
+    return cache[key]
 
 
 def main() -> None:
@@ -44,11 +49,11 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     capture = load_capture(a.data)
     frames = capture.split("train")
-    locs, enc, sub = {}, None, RefineConfig(subpixel=a.method)
+    locs, enc, sub, triangulated = {}, None, RefineConfig(subpixel=a.method), {}
     for path in a.maps:
         m = load_map(path)
         enc = enc or encoder_from_info(m.encoder)
-        lm = landmarks_with(m, frames, a.method)
+        lm = landmarks_with(m, frames, a.method, triangulated)
         print(f"{path}: {len(m.landmarks)} landmarks as mapped, {len(lm)} with {a.method} keypoints", flush=True)
         locs[f"{path}, as mapped"] = Localizer(m, enc)
         locs[f"{path}, {a.method} query keypoints"] = Localizer(m, enc, refine=sub)
