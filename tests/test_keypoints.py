@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from mace_engine.bench.keypoint_precision import homography_errors
 from mace_engine.encoders.keypoints import SUBPIXEL_METHODS, KeypointDetector, subpixel_offsets
 
 
@@ -43,27 +44,11 @@ def _texture_HW3(seed: int, H: int = 960, W: int = 1280) -> np.ndarray:
     return np.dstack([grey, grey, grey])
 
 
-def _keypoint_errors(det: KeypointDetector, full_HW3: np.ndarray, H_33: np.ndarray, s: float) -> np.ndarray:
-    """Distance from each keypoint of the reduced photo, sent through the known homography ``H_33`` (full
-    resolution pixels), to the nearest keypoint of the reduced warped photo (within 1.5 px)."""
-    h, w = full_HW3.shape[:2]
-    size = (round(w / s), round(h / s))
-    a = cv2.resize(full_HW3, size, interpolation=cv2.INTER_AREA)
-    b = cv2.resize(cv2.warpPerspective(full_HW3, H_33, (w, h), flags=cv2.INTER_CUBIC), size,
-                   interpolation=cv2.INTER_AREA)
-    ka, kb = det(a)[0], det(b)[0]
-    p = np.c_[(ka + 0.5) * s - 0.5, np.ones(len(ka))] @ H_33.T  # reduced pixel x <-> full (x + 0.5) s - 0.5
-    pred = (p[:, :2] / p[:, 2:] + 0.5) / s - 0.5
-    pred = pred[((pred > 4) & (pred < np.array(size) - 5)).all(1)]
-    d = np.sqrt(((pred[:, None] - kb[None]) ** 2).sum(-1)).min(1)
-    return d[d <= 1.5]
-
-
 def test_subpixel_keypoints_sit_nearer_where_a_known_homography_sends_them():
     """Two views of a textured plane (one warped by a known homography, both reduced 4x by area): the
     keypoints' nearest detections lie nearer the homography's prediction with the fit (here median 0.74 px
     without, 0.62 "parabola", 0.55 "softargmax"; on photos, Strecha and fox, 0.74 / 0.64 / 0.59 px:
-    scripts/keypoint_subpixel.py)."""
+    ``mace bench keypoints``, whose measurement this is)."""
     rng = np.random.default_rng(0)
     dets = {m: KeypointDetector(subpixel=m) for m in SUBPIXEL_METHODS}
     errs = {m: [] for m in dets}
@@ -75,10 +60,34 @@ def test_subpixel_keypoints_sit_nearer_where_a_known_homography_sends_them():
                       [sc * np.sin(a), sc * np.cos(a), rng.uniform(-3, 3)], [0, 0, 1]])
         H = np.linalg.inv(c) @ R @ c
         for m, det in dets.items():
-            errs[m].append(_keypoint_errors(det, im, H, 4.0))
+            errs[m].append(homography_errors(det, im, H, 4.0))
     med = {m: float(np.median(np.concatenate(e))) for m, e in errs.items()}
     assert min(len(np.concatenate(e)) for e in errs.values()) > 300, {m: len(np.concatenate(e)) for m, e in errs.items()}
     assert med["softargmax"] < 0.85 * med["none"] and med["parabola"] < 0.95 * med["none"], med
+
+
+def test_keypoint_bench_writes_a_row_per_method_and_names_a_bad_folder(tiny_scene: Path, tmp_path: Path):
+    """``mace bench keypoints`` end to end on the tiny scene's photos (its precision claim is the test above)."""
+    import json
+    import subprocess
+    import sys
+
+    from mace_engine.bench.keypoint_precision import run_keypoint_bench
+    from mace_engine.errors import DatasetError
+
+    out = tmp_path / "kp.json"
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "bench", "keypoints", str(tiny_scene / "train" / "rgb"),
+                        "--short-side", "120", "--pairs", "1", "--stride", "40", "--json", str(out),
+                        "--markdown", str(tmp_path / "kp.md")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert data["view_pairs"] == 4 and [row["subpixel"] for row in data["rows"]] == list(SUBPIXEL_METHODS)
+    for row in data["rows"]:
+        assert row["keypoints"] > 20 and 0 < row["median_px"] < 1.5 and row["rms_px"] <= 1.5, row
+    assert "| softargmax |" in (tmp_path / "kp.md").read_text()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no .jpg / .png photos in it"):
+        run_keypoint_bench([tmp_path / "empty"])
 
 
 def test_detection_is_xfeats_own_and_the_fit_moves_only_the_pixels(tiny_scene: Path):

@@ -52,6 +52,14 @@ def register(sub) -> None:
     e.add_argument("--splats", type=int, default=1_000_000)
     _outputs(e)
     e.set_defaults(func=run_export)
+    k = bsub.add_parser("keypoints", help="keypoint precision through known homographies: XFeat's integer peaks "
+                                          "vs the sub-pixel fits")
+    k.add_argument("folders", type=Path, nargs="+", help="folders of photos (.jpg / .png)")
+    k.add_argument("--short-side", type=int, default=240, help="detection resolution: short side in px (default 240)")
+    k.add_argument("--pairs", type=int, default=3, help="random homographies per photo (default 3)")
+    k.add_argument("--stride", type=int, default=2, help="every N-th photo of each folder (default 2)")
+    _outputs(k)
+    k.set_defaults(func=run_keypoints)
     r = bsub.add_parser("raster", help="CPU rasterizer forward + backward, one Gaussian per pixel")
     r.add_argument("--reps", type=int, default=3)
     r.add_argument("--tiles", default="4,8,16", help="tile sizes to compare")
@@ -90,6 +98,15 @@ def run_export(args: argparse.Namespace) -> int:
 
     data = run_export_bench(args.splats)
     print(write_report(data, COLUMNS, args.json, args.markdown, f"Splat export, {args.splats} Gaussians"))
+    return 0
+
+
+def run_keypoints(args: argparse.Namespace) -> int:
+    from mace_engine.bench.keypoint_precision import COLUMNS, run_keypoint_bench
+
+    data = run_keypoint_bench(args.folders, args.short_side, args.pairs, args.stride)
+    print(write_report(data, COLUMNS, args.json, args.markdown,
+                       f"Keypoint precision: {data['view_pairs']} view pairs at a {data['short_side']} px short side"))
     return 0
 
 
