@@ -73,7 +73,7 @@ def test_keypoint_bench_writes_a_row_per_method_and_names_a_bad_folder(tiny_scen
     import sys
 
     from mace_engine.bench.keypoint_precision import run_keypoint_bench
-    from mace_engine.errors import DatasetError
+    from mace_engine.errors import DatasetError, MaceError
 
     out = tmp_path / "kp.json"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "bench", "keypoints", str(tiny_scene / "train" / "rgb"),
@@ -85,9 +85,15 @@ def test_keypoint_bench_writes_a_row_per_method_and_names_a_bad_folder(tiny_scen
     for row in data["rows"]:
         assert row["keypoints"] > 20 and 0 < row["median_px"] < 1.5 and row["rms_px"] <= 1.5, row
     assert "| softargmax |" in (tmp_path / "kp.md").read_text()
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "bench", "keypoints", str(tmp_path), "--stride", "0"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--stride must be >= 1, got 0" in r.stderr, r.stderr
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="no .jpg / .png photos in it"):
         run_keypoint_bench([tmp_path / "empty"])
+    cv2.imwrite(str(tmp_path / "empty" / "grey.png"), np.full((120, 160, 3), 128, np.uint8))
+    with pytest.raises(MaceError, match="no keypoint of 1 photos found its partner"):
+        run_keypoint_bench([tmp_path / "empty"], short_side=120, pairs_per_image=1)
 
 
 def test_detection_is_xfeats_own_and_the_fit_moves_only_the_pixels(tiny_scene: Path):

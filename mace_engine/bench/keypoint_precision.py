@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from mace_engine.encoders.keypoints import SUBPIXEL_METHODS, KeypointDetector
-from mace_engine.errors import DatasetError
+from mace_engine.errors import DatasetError, MaceError
 
 COLUMNS = ["subpixel", "keypoints", "median_px", "mean_px", "rms_px", "pct_within_0_5px"]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -94,6 +94,9 @@ def run_keypoint_bench(dirs: list[Path], short_side: int = 240, pairs_per_image:
     rows = []
     for m, e in errs.items():
         e = np.concatenate(e)
+        if not len(e):
+            raise MaceError(f"no keypoint of {len(paths)} photos found its partner within {max_px} px with "
+                            f"subpixel={m}: photos without texture, or a short side too small for XFeat?")
         rows.append({"subpixel": m, "keypoints": int(len(e)), "median_px": float(np.median(e)),
                      "mean_px": float(e.mean()), "rms_px": float(np.sqrt((e ** 2).mean())),
                      "pct_within_0_5px": float(100 * (e <= 0.5).mean())})

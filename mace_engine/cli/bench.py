@@ -102,6 +102,12 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_keypoints(args: argparse.Namespace) -> int:
+    from mace_engine.errors import MaceError
+
+    for name, value, least in (("--short-side", args.short_side, 32), ("--pairs", args.pairs, 1),
+                               ("--stride", args.stride, 1)):
+        if value < least:
+            raise MaceError(f"{name} must be >= {least}, got {value}")
     from mace_engine.bench.keypoint_precision import COLUMNS, run_keypoint_bench
 
     data = run_keypoint_bench(args.folders, args.short_side, args.pairs, args.stride)
