@@ -89,7 +89,7 @@ def test_keypoint_bench_writes_a_row_per_method_and_names_a_bad_folder(tiny_scen
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "--stride must be >= 1, got 0" in r.stderr, r.stderr
     (tmp_path / "empty").mkdir()
-    with pytest.raises(DatasetError, match="no .jpg / .png photos in it"):
+    with pytest.raises(DatasetError, match=r"no photos in it \(\.bmp / \.jpeg / \.jpg / \.png / \.tif / \.tiff / \.webp\)"):
         run_keypoint_bench([tmp_path / "empty"])
     cv2.imwrite(str(tmp_path / "empty" / "grey.png"), np.full((120, 160, 3), 128, np.uint8))
     with pytest.raises(MaceError, match="no keypoint of 1 photos found its partner"):

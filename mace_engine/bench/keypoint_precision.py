@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 import torch
 
+from mace_engine.data.readers.ace import IMAGE_SUFFIXES  # the photos a dataset folder may hold
 from mace_engine.encoders.keypoints import SUBPIXEL_METHODS, KeypointDetector
 from mace_engine.errors import DatasetError, MaceError
 
 COLUMNS = ["subpixel", "keypoints", "median_px", "mean_px", "rms_px", "pct_within_0_5px"]
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 def reduce_image(image_HW3: np.ndarray, s: float) -> np.ndarray:
@@ -69,7 +69,7 @@ def image_paths(dirs: list[Path], stride: int) -> list[Path]:
             raise DatasetError(d, "not a folder of photos")
         found = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not found:
-            raise DatasetError(d, "no .jpg / .png photos in it")
+            raise DatasetError(d, f"no photos in it ({' / '.join(sorted(IMAGE_SUFFIXES))})")
         paths += found[::stride]
     return paths
 

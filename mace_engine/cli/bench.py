@@ -54,7 +54,7 @@ def register(sub) -> None:
     e.set_defaults(func=run_export)
     k = bsub.add_parser("keypoints", help="keypoint precision through known homographies: XFeat's integer peaks "
                                           "vs the sub-pixel fits")
-    k.add_argument("folders", type=Path, nargs="+", help="folders of photos (.jpg / .png)")
+    k.add_argument("folders", type=Path, nargs="+", help="folders of photos (.jpg, .png, .tif, .bmp, .webp)")
     k.add_argument("--short-side", type=int, default=240, help="detection resolution: short side in px (default 240)")
     k.add_argument("--pairs", type=int, default=3, help="random homographies per photo (default 3)")
     k.add_argument("--stride", type=int, default=2, help="every N-th photo of each folder (default 2)")
