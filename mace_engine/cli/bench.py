@@ -7,6 +7,7 @@ from pathlib import Path
 from mace_engine.bench import LOCALIZATION_VARIANTS
 from mace_engine.bench.report import write_report
 from mace_engine.cli.common import add_mapping_options, mapping_config
+from mace_engine.data.readers.ace import IMAGE_SUFFIXES
 
 
 def register(sub) -> None:
@@ -54,7 +55,7 @@ def register(sub) -> None:
     e.set_defaults(func=run_export)
     k = bsub.add_parser("keypoints", help="keypoint precision through known homographies: XFeat's integer peaks "
                                           "vs the sub-pixel fits")
-    k.add_argument("folders", type=Path, nargs="+", help="folders of photos (.jpg, .png, .tif, .bmp, .webp)")
+    k.add_argument("folders", type=Path, nargs="+", help=f"folders of photos ({', '.join(sorted(IMAGE_SUFFIXES))})")
     k.add_argument("--short-side", type=int, default=240, help="detection resolution: short side in px (default 240)")
     k.add_argument("--pairs", type=int, default=3, help="random homographies per photo (default 3)")
     k.add_argument("--stride", type=int, default=2, help="every N-th photo of each folder (default 2)")
