@@ -4,8 +4,9 @@
         --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt]
     python export_scene.py ...          (the same, where bpy is the installed module)
 
-Uses the add-on's own code paths (mace_blender, export/). The engine (torch) runs as a subprocess:
---engine-python, else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
+Photos: the engine's types (.bmp .jpeg .jpg .png .tif .tiff .webp); without --focal / --intrinsics each
+photo's EXIF focal length gives K. Uses the add-on's own code paths (mace_blender, export/). The engine
+(torch) runs as a subprocess: --engine-python, else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
 Exit code 0 on success; otherwise 1 and one line on stderr saying why.
 """
 from __future__ import annotations
@@ -18,15 +19,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
-
-
 def parse(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="export_scene.py", description=__doc__.splitlines()[0])
     p.add_argument("--map", help=".mace map (with --images)")
     p.add_argument("--images", help="folder of query photos to localize")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--focal", type=float, help="focal length of the photos in pixels")
+    g.add_argument("--focal", type=float, help="focal length of the photos in pixels (neither: each photo's EXIF)")
     g.add_argument("--intrinsics", help="3x3 K file (OpenCV convention)")
     p.add_argument("--splats", help="splat file to import (.ply .glb .gltf .usd[acz] .splat)")
     p.add_argument("--out", required=True, help="output folder")
@@ -59,11 +57,11 @@ def run(args: argparse.Namespace) -> str:
     if args.map or args.images:
         if not (args.map and args.images):
             raise SystemExit("--map and --images go together")
-        images = sorted(str(p) for p in Path(args.images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not Path(args.images).is_dir():
+            raise SystemExit(f"{args.images}: not a folder")
+        images = jobs.photos_in(args.images)
         if not images:
-            raise SystemExit(f"{args.images}: no .jpg/.png photos")
-        if args.focal is None and args.intrinsics is None:
-            raise SystemExit("localizing needs --focal or --intrinsics")
+            raise SystemExit(f"{args.images}: no photos in it ({' / '.join(jobs.PHOTO_SUFFIXES)})")
         job, poses = jobs.start_localize(engine_python(args.engine_python), args.map, images, args.focal,
                                          args.intrinsics, str(out / "poses.json"))
         if job.wait() != "done":

@@ -12,6 +12,20 @@ from .engine import EngineJob
 
 _TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; discard_output removes them
 
+# The photo types `mace localize` reads (the engine's IMAGE_SUFFIXES, mace_engine/data/readers/ace.py; the add-on
+# may not import the engine, so tests/test_blender_extension.py checks the two lists agree).
+PHOTO_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff", ".webp")
+
+
+def photo_glob() -> str:
+    """A file browser filter for PHOTO_SUFFIXES in both cases (``*.jpg;*.JPG;...``)."""
+    return ";".join(f"*{s};*{s.upper()}" for s in PHOTO_SUFFIXES)
+
+
+def photos_in(folder: str | Path) -> list[str]:
+    """The photos directly in ``folder`` (PHOTO_SUFFIXES, any case), sorted by path."""
+    return sorted(str(p) for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)
+
 
 def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
                    intrinsics: str | None = None, out: str | None = None, fallback: int = 0) -> tuple[EngineJob, str]:

@@ -47,7 +47,7 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
     bl_label = "Import Query Images"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: bpy.props.StringProperty(default="*.jpg;*.jpeg;*.png;*.JPG;*.JPEG;*.PNG", options={"HIDDEN"})
+    filter_glob: bpy.props.StringProperty(default=jobs.photo_glob(), options={"HIDDEN"})
     files: bpy.props.CollectionProperty(type=bpy.types.OperatorFileListElement)
     directory: bpy.props.StringProperty(subtype="DIR_PATH")
 

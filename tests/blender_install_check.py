@@ -22,6 +22,8 @@ except RuntimeError as e:
     out["check_bad"] = False
     out["error_reported"] = str(e)
 out["status_bad"] = prefs.status
+# what the query photos' file browser shows: the installed operator's filter
+out["photo_glob"] = bpy.ops.mace.import_queries.get_rna_type().properties["filter_glob"].default
 bpy.ops.preferences.addon_disable(module=mod)
 out["panel_after_disable"] = hasattr(bpy.types, "MACE_PT_localize_splat")
 print("@@RESULT " + json.dumps(out))

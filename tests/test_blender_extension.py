@@ -86,6 +86,20 @@ def test_installs_registers_and_checks_engine(blender, built_zip, tmp_path):
     assert not res["check_bad"] and res["status_bad"] == "engine not found at /no/such/python"
     assert "engine not found at /no/such/python" in res["error_reported"]
     assert not res["panel_after_disable"]
+    globs = set(res["photo_glob"].split(";"))
+    assert {"*.jpg", "*.JPEG", "*.png", "*.tif", "*.TIFF", "*.webp", "*.bmp"} <= globs, res["photo_glob"]
+
+
+def test_addon_reads_the_photos_the_engine_reads(tmp_path):
+    """The add-on may not import the engine, so it keeps its own list of photo types: it must be the engine's."""
+    from mace_blender.jobs import PHOTO_SUFFIXES, photos_in
+    from mace_engine.data.readers.ace import IMAGE_SUFFIXES
+
+    assert set(PHOTO_SUFFIXES) == IMAGE_SUFFIXES
+    for name in ("b.WEBP", "a.tif", "c.jpeg", "notes.txt", "d.png.json"):
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "e.jpg").mkdir()  # a folder is not a photo
+    assert [Path(p).name for p in photos_in(tmp_path)] == ["a.tif", "b.WEBP", "c.jpeg"]
 
 
 def _scene_inputs(work: Path, tiny_scene: Path) -> None:
@@ -156,6 +170,14 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     work = tmp_path / "in"
     work.mkdir()
     _scene_inputs(work, tiny_scene)
+    from PIL import Image
+
+    # photos as a pipeline gets them: not only PNG (lossless, so the poses are the PNGs' own)
+    pngs = sorted((work / "photos").iterdir())
+    for src, dst in zip(pngs[:2], ("q1.webp", "q2.TIF")):
+        with Image.open(src) as im:
+            im.save(work / "photos" / dst, lossless=True) if dst.endswith("webp") else im.save(work / "photos" / dst)
+        src.unlink()
     out = tmp_path / "out"
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "MACE_ENGINE_PYTHON": sys.executable}
     cmd = ["timeout", "600", blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
@@ -167,11 +189,17 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     from export.io import read_splats
 
     poses = json.loads((out / "poses.json").read_text())["frames"]
+    assert sorted(Path(f["image"]).name for f in poses) == sorted(p.name for p in (work / "photos").iterdir())
     n_loc = sum(f["localized"] for f in poses)
     for fmt in ("ply", "glb", "usdz"):
         s, cams = read_splats(out / f"scene.{fmt}")
         assert len(s) == 5000 and (fmt == "ply" or len(cams) == n_loc)
     assert (out / "scene.blend").stat().st_size > 10_000
+    # neither --focal nor --intrinsics: each photo's EXIF; these have none, and the engine's error comes through
+    bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
+                          str(work / "photos"), "--out", str(tmp_path / "x")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert bad.returncode == 1 and "no focal length in its EXIF" in bad.stderr, bad.stderr[-2000:]
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
     assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"
