@@ -15,6 +15,10 @@ import numpy as np
 from .conventions import rotation_error
 from .errors import AssetError
 
+# The photo types the engine reads (mace_engine.data.readers.ace.IMAGE_SUFFIXES) and the add-on offers to localize:
+# one list here, the layer both of them import.
+PHOTO_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff", ".webp")
+
 
 @dataclass
 class CameraRecord:

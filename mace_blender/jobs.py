@@ -12,9 +12,7 @@ from .engine import EngineJob
 
 _TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; discard_output removes them
 
-# The photo types `mace localize` reads (the engine's IMAGE_SUFFIXES, mace_engine/data/readers/ace.py; the add-on
-# may not import the engine, so tests/test_blender_extension.py checks the two lists agree).
-PHOTO_SUFFIXES = (".bmp", ".jpeg", ".jpg", ".png", ".tif", ".tiff", ".webp")
+PHOTO_SUFFIXES = cams_mod.PHOTO_SUFFIXES  # the photo types `mace localize` reads (one list, in export/cameras.py)
 
 
 def photo_glob() -> str:

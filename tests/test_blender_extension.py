@@ -91,7 +91,7 @@ def test_installs_registers_and_checks_engine(blender, built_zip, tmp_path):
 
 
 def test_addon_reads_the_photos_the_engine_reads(tmp_path):
-    """The add-on may not import the engine, so it keeps its own list of photo types: it must be the engine's."""
+    """The add-on may not import the engine; its photo types come from export/, and must be the engine's."""
     from mace_blender.jobs import PHOTO_SUFFIXES, photos_in
     from mace_engine.data.readers.ace import IMAGE_SUFFIXES
 

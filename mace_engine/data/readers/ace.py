@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.cameras import PHOTO_SUFFIXES
 from export.conventions import UP_AXES, centred_intrinsics
 from mace_engine.data.capture import SPLITS, Capture, Frame
 from mace_engine.data.images import image_size
@@ -20,7 +21,7 @@ from mace_engine.data.options import ReadOptions
 from mace_engine.data.readers.textfiles import read_matrix, write_matrix
 from mace_engine.errors import DatasetError
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
+IMAGE_SUFFIXES = set(PHOTO_SUFFIXES)  # the list the add-on uses too (export/cameras.py)
 FORMAT = "ace"
 
 
