@@ -583,6 +583,13 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     assert rows["MACE"]["active_mb"] <= fb["active_mb"] <= rows["Poker"]["active_mb"]
     assert fb["pct_localized"] >= rows["MACE"]["pct_localized"]
     assert "| Poker |" in md.read_text() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # MACE against each baseline query by query (bench.paired), over the same queries as the rows' medians
+    paired = {(p["a"], p["b"]): p for p in data["paired"]}
+    assert set(paired) == {("MACE", "ACE"), ("MACE", "Poker"), ("MACE w/o refinement", "ACE w/o refinement")}
+    for (a, b), p in paired.items():
+        assert p["queries"] == len(data["frames"][a]) == p["both"] + p["only_a"] + p["only_b"] + p["neither"]
+        assert (p["median_t_cm_a"], p["median_t_cm_b"]) == (rows[a]["median_t_cm"], rows[b]["median_t_cm"])
+    assert "## Query by query (paired)" in md.read_text()
     assert "K = 2, training seed 2)" in md.read_text()
     # --from-maps evaluates the kept maps again without mapping: the same rows, the map's own settings
     again = tmp_path / "again.json"

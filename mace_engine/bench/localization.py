@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from mace_engine.bench import LOCALIZATION_VARIANTS
+from mace_engine.bench.paired import paired_rows
 from mace_engine.data import Capture, load_capture
 from mace_engine.encoders import make_encoder
 from mace_engine.encoders.registry import encoder_from_info
@@ -188,6 +189,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "width": cfg.width, **_gate_settings(maps),
             "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
+            "paired": paired_rows({k: v["frames"] for k, v in results.items()}),
             "frames": {k: v["frames"] for k, v in results.items()},
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "latency: every map is built first, then each query is localized by every row in turn "
@@ -201,7 +203,10 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                       "*_unguarded: medians over RANSAC's poses before the not-localized guard (over the refined "
                       "poses where the keypoint refinement held)",
                       "every row refines its expert's pose on the map's landmarks (localize.refine) unless it says "
-                      "'w/o refinement': those are the same maps and routing with the experts' PnP poses only"]
+                      "'w/o refinement': those are the same maps and routing with the experts' PnP poses only",
+                      "paired: two rows query by query (bench.paired): queries both / only one / neither localize, "
+                      "medians over all (failures infinite) and over the queries both localize, and on those how often "
+                      "each is closer by more than 1 %"]
             + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
 
 

@@ -16,8 +16,15 @@ def markdown_table(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(data: dict, columns: list[str], json_path: Path | None, md_path: Path | None, title: str) -> str:
+def write_report(data: dict, columns: list[str], json_path: Path | None, md_path: Path | None, title: str,
+                 sections: tuple[tuple[str, list[dict], list[str]], ...] = ()) -> str:
+    """The Markdown (returned, and written to ``md_path``): ``title``, the table of ``data["rows"]``, then each of
+    ``sections`` (heading, rows, columns) as a table of its own, then ``data["notes"]``; ``data`` as JSON to
+    ``json_path``. Both files atomic."""
     md = f"# {title}\n\n" + markdown_table(data["rows"], columns)
+    for heading, rows, cols in sections:
+        if rows:
+            md += f"\n## {heading}\n\n" + markdown_table(rows, cols)
     if data.get("notes"):
         md += "\n" + "\n".join(f"- {n}" for n in data["notes"]) + "\n"
     if json_path:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from mace_engine.bench import LOCALIZATION_VARIANTS
@@ -41,6 +42,15 @@ def register(sub) -> None:
                          "in the gate's order, until one does (default: all the others)")
     _outputs(lo)
     lo.set_defaults(func=run_localization)
+    pa = bsub.add_parser("paired", help="two rows of a `bench localization` JSON query by query: which queries "
+                                        "each localizes, and the medians over those both do")
+    pa.add_argument("results", type=Path, nargs="+",
+                    help="`mace bench localization --json` files of the same queries (several: rows from separate runs)")
+    pa.add_argument("--pairs", default=None, metavar="A:B,...",
+                    help="rows to compare, e.g. 'MACE:ACE,MACE:Poker' (default: MACE against each baseline and "
+                         "ablation in the file)")
+    _outputs(pa)
+    pa.set_defaults(func=run_paired)
     sp = bsub.add_parser("splat", help="feed-forward Gaussian head vs per-scene 3DGS, same budget")
     sp.add_argument("map", type=Path)
     sp.add_argument("data", type=Path)
@@ -131,9 +141,39 @@ def run_localization(args: argparse.Namespace) -> int:
     data = run_localization_bench(args.data, mapping_config(args), args.experts, args.figure,
                                   tuple(v.strip() for v in args.variants.split(",") if v.strip()), keep_maps=args.keep_maps,
                                   fallback=args.fallback, from_maps=args.from_maps)
+    from mace_engine.bench.paired import COLUMNS as PAIRED_COLUMNS
+
     print(write_report(data, COLUMNS, args.json, args.markdown,
                        f"Localization: {args.data} ({data['iterations']} iterations of {data['batch']} cells, "
-                       f"width {data['width']}, K = {data['experts']}, {_seeds_text(data['rows'])})"))
+                       f"width {data['width']}, K = {data['experts']}, {_seeds_text(data['rows'])})",
+                       sections=(("Query by query (paired)", data["paired"], PAIRED_COLUMNS),)))
+    return 0
+
+
+def run_paired(args: argparse.Namespace) -> int:
+    from mace_engine.bench.paired import COLUMNS, paired_from_benches
+    from mace_engine.errors import MaceError
+
+    results = []
+    for path in args.results:
+        try:
+            results.append((str(path), json.loads(path.read_text())))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise MaceError(f"{path}: cannot read it as JSON ({e})") from e
+    pairs = None
+    if args.pairs is not None:
+        pairs = [tuple(n.strip() for n in p.split(":")) for p in args.pairs.split(",") if p.strip()]
+        if not pairs or any(len(p) != 2 or not all(p) for p in pairs):
+            raise MaceError(f"--pairs: expected 'A:B,...' (row names), got {args.pairs!r}")
+    rows = paired_from_benches(results, pairs)
+    sources = ", ".join(src for src, _ in results)
+    if not rows:
+        raise MaceError(f"{sources}: none of the default pairs' rows are in it; name them with --pairs A:B")
+    out = {"benchmark": "paired", "sources": [src for src, _ in results], "rows": rows,
+           "notes": ["median_t_cm_*: over all queries, a failure counting as infinite (as the bench's table); "
+                     "shared_*: over the queries both rows localize; a_closer / b_closer: shared queries where one "
+                     "translation error is below the other's by more than 1 %"]}
+    print(write_report(out, COLUMNS, args.json, args.markdown, f"Query by query: {sources}"))
     return 0
 
 
