@@ -43,11 +43,14 @@ class CameraRecord:
 
 
 def camera_from_dict(d: dict, where: str) -> CameraRecord:
+    if not isinstance(d, dict):
+        raise AssetError(where, f"a camera entry is a {type(d).__name__}, not an object")
     try:
         K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
         c2w = None if d.get("c2w") is None else np.asarray(d["c2w"], dtype=np.float64).reshape(4, 4)
         name, width, height = str(d["name"]), int(d["width"]), int(d["height"])
-    except (KeyError, TypeError, ValueError) as e:
+        inliers = int(d.get("inliers") or 0)
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise AssetError(where, f"camera entry {d.get('name', '?')!r} is malformed ({e!r})") from None
     if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or width <= 0 or height <= 0:
         raise AssetError(where, f"camera {name!r}: bad intrinsics or image size")
@@ -55,7 +58,7 @@ def camera_from_dict(d: dict, where: str) -> CameraRecord:
         raise AssetError(where, f"camera {name!r}: c2w is not a rigid transform")
     status = d.get("status") or ("localized" if c2w is not None else "not localized")
     known = {"name", "K", "width", "height", "c2w", "status", "localized", "inliers", "expert"}
-    return CameraRecord(name, K, width, height, c2w, status, int(d.get("inliers") or 0), d.get("expert"),
+    return CameraRecord(name, K, width, height, c2w, status, inliers, d.get("expert"),
                         {k: v for k, v in d.items() if k not in known and k in ("image", "inlier_ratio", "reason")})
 
 
@@ -63,8 +66,8 @@ def read_poses_json(path: Path) -> list[CameraRecord]:
     """Cameras from a ``mace localize`` poses.json (``{"frames": [...]}``) or a bare list of entries."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise AssetError(path, f"cannot read cameras ({e})") from None
     rows = data.get("frames") if isinstance(data, dict) else data
     if not isinstance(rows, list):

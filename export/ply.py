@@ -85,25 +85,32 @@ def read_ply_vertices(path: Path) -> tuple[np.ndarray, list[str]]:
                 continue
             if words[0] == "end_header":
                 break
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "comment":
+            if words[0] == "comment":
                 comments.append(" ".join(words[1:]))
-            elif words[0] == "element":
+                continue
+            line_text = " ".join(words)
+            if words[0] == "format" and len(words) >= 2:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3 and words[2].isascii() and words[2].isdigit():
                 elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property":
+            elif words[0] == "property" and len(words) >= 3:
                 if not elements:
                     raise AssetError(path, "PLY property before any element")
-                if words[1] == "list" or words[1] not in _PLY_TYPES:
+                if words[1] == "list" or words[1] not in _PLY_TYPES or len(words) != 3:
                     raise AssetError(path, f"unsupported PLY property {' '.join(words[1:])!r}")
                 elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            elif words[0] in ("format", "element", "property"):
+                raise AssetError(path, f"malformed PLY header line {line_text[:80]!r}")
         order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
         if order is None:
             raise AssetError(path, f"PLY format {fmt!r} is not supported (binary PLY only, as 3DGS writes)")
         offset = f.tell()
     skip = 0
     for name, count, props in elements:
-        dtype = np.dtype([(p, order + t) for p, t in props])
+        try:
+            dtype = np.dtype([(p, order + t) for p, t in props])
+        except ValueError as e:  # e.g. two properties of one name
+            raise AssetError(path, f"PLY element {name!r} has unusable properties ({e})") from None
         if name == "vertex":
             try:
                 v = np.fromfile(path, dtype=dtype, count=count, offset=offset + skip)

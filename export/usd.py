@@ -115,16 +115,38 @@ def write_usd(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), R_
 
 
 def read_usd(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
-    """Splats (the first ParticleField3DGaussianSplat) and cameras, back in the engine world."""
-    from pxr import Tf, Usd, UsdGeom, UsdVol
+    """Splats (the first ParticleField3DGaussianSplat) and cameras, back in the engine world; a file USD cannot
+    read, or whose splat attributes do not fit together, is an ``AssetError`` naming it."""
+    from pxr import Tf, Usd
 
     path = Path(path)
     try:
         stage = Usd.Stage.Open(str(path)) if path.exists() else None
-    except Tf.ErrorException as e:
-        raise AssetError(path, f"not a readable USD file ({str(e).strip().splitlines()[-1].strip()[:200]})") from None
-    if stage is None:
-        raise AssetError(path, "not a readable USD file")
+        if stage is None:
+            raise AssetError(path, "not a readable USD file")
+        return _read_stage(path, stage)
+    except AssetError:
+        raise
+    except Tf.ErrorException as e:  # a crate file's arrays are read lazily: damage shows at the first read
+        raise AssetError(path, f"not a readable USD file ({_tf_message(e)})") from None
+    except (ValueError, TypeError) as e:  # arrays of the wrong length or type for their attribute
+        raise AssetError(path, f"malformed splat or camera data ({e})") from None
+
+
+def _tf_message(e: Exception) -> str:
+    """The last line of a USD error, at most 200 characters. USD's message can quote the damaged file's bytes,
+    which are not always UTF-8: then only that much is said."""
+    try:
+        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    except UnicodeDecodeError:
+        return "USD's message about it is not valid UTF-8"
+    return lines[-1][:200] if lines else type(e).__name__
+
+
+def _read_stage(path: Path, stage) -> tuple[SplatSet, list[CameraRecord]]:
+    """``read_usd`` on an opened stage."""
+    from pxr import Usd, UsdGeom, UsdVol
+
     prims = [p for p in stage.Traverse() if p.IsA(UsdVol.ParticleField3DGaussianSplat)]
     if not prims:
         raise AssetError(path, "no ParticleField3DGaussianSplat prim")

@@ -110,6 +110,48 @@ def test_truncated_colmap_binary(tmp_path):
     expect_error(root, "cameras.bin", "truncated")
 
 
+def _transforms(root, frames, **meta):
+    root.mkdir(exist_ok=True)
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(root / "a.png")
+    (root / "transforms.json").write_text(json.dumps({"fl_x": 50, "w": 64, "h": 48, **meta, "frames": frames}))
+    return root
+
+
+@pytest.mark.parametrize("frames, meta, words", [
+    ([3], {}, "an entry of 'frames' is not an object"),
+    ([{"file_path": "a.png", "transform_matrix": np.eye(4).tolist(), "fl_x": "wide"}], {}, "an intrinsic is not a usable number"),
+    ([{"file_path": "a.png", "transform_matrix": np.eye(4).tolist()}], {"w": [64]}, "an intrinsic is not a usable number"),
+    ([{"file_path": "a.png", "transform_matrix": np.eye(4).tolist(), "k1": float("nan")}], {}, "non-finite distortion"),
+])
+def test_transforms_values_of_the_wrong_kind(tmp_path, frames, meta, words):
+    """Each names transforms.json (or the frame's image) and the problem; before, a raw TypeError,
+    ValueError or AttributeError, or (NaN distortion) a capture whose undistorted images are NaN."""
+    expect_error(_transforms(tmp_path / "ds", frames, **meta), words)
+
+
+def test_text_files_that_are_not_utf8(tmp_path):
+    """COLMAP text models, transforms.json and NVM files are read as UTF-8; other bytes name the file."""
+    root = _transforms(tmp_path / "tf", [{"file_path": "a.png", "transform_matrix": np.eye(4).tolist()}])
+    (root / "transforms.json").write_bytes((root / "transforms.json").read_bytes().replace(b"a.png", b"\xe9.png"))
+    expect_error(root, "transforms.json", "not UTF-8 text (byte 0xe9")
+    model = tmp_path / "c" / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_bytes(b"# caf\xe9\n1 PINHOLE 64 48 50 50 32 24\n")
+    (model / "images.txt").write_text("")
+    expect_error(tmp_path / "c", "cameras.txt", "not UTF-8 text (byte 0xe9 at offset 5)")
+
+
+def test_colmap_binary_point_count_past_the_end(tmp_path):
+    """An image's 2D-point count larger than the file is a truncation error, not an OSError from seek."""
+    model = tmp_path / "c" / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.bin").write_bytes(struct.pack("<Q", 1) + struct.pack("<iiQQ", 1, 1, 64, 48)
+                                        + struct.pack("<4d", 50, 50, 32, 24))
+    image = struct.pack("<idddddddi", 1, 1, 0, 0, 0, 0, 0, 0, 1) + b"a.png\0" + struct.pack("<Q", 2 ** 62)
+    (model / "images.bin").write_bytes(struct.pack("<Q", 1) + image)
+    expect_error(tmp_path / "c", "images.bin", "truncated", "'a.png'")
+
+
 def test_unknown_layout(tmp_path):
     expect_error(tmp_path, "no known dataset layout")
 

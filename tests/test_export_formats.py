@@ -231,6 +231,69 @@ def test_corrupt_files_give_clear_errors(tmp_path):
         assert name in str(e.value)
 
 
+@pytest.mark.parametrize("suffix", [".ply", ".glb", ".gltf", ".usda", ".usdc", ".usdz", ".splat"])
+def test_damaged_files_give_asset_errors_only(tmp_path, suffix):
+    """A file cut short or with bytes overwritten (120 seeded damages each) reads back or fails with an
+    AssetError naming it, never another exception. Before this test a PLY ``element`` line without its count
+    raised IndexError, a USDA file whose damaged bytes USD quotes raised UnicodeDecodeError from USD's own
+    message, and a USDC file whose damaged array USD reads only on first use escaped as pxr's ErrorException.
+    A .usdc is only cut short here: usd-core itself, given overwritten bytes in a crate file's values or
+    sections, can take 10-16 GB and 10-30 s before it reports the error (3 of 120 damaged 6 KB files, session
+    46), which no check of ours before ``Usd.Stage.Open`` can bound."""
+    import random
+
+    good = tmp_path / f"good{suffix}"
+    write_splats(good, random_splats(40, degree=1), [] if suffix == ".splat" else [a_camera()])
+    data, bad = good.read_bytes(), tmp_path / f"bad{suffix}"
+    for trial in range(120):
+        r, b = random.Random(trial), bytearray(data)
+        if trial % 3 == 0 or suffix == ".usdc":
+            b = b[:r.randrange(1, len(b))]
+        else:  # anywhere, or within the header, where parsers decide what follows
+            span = len(b) if trial % 3 == 1 else min(len(b), 400)
+            for _ in range(r.randrange(1, 20)):
+                b[r.randrange(span)] = r.randrange(256)
+        bad.write_bytes(bytes(b))
+        try:
+            read_splats(bad)
+        except AssetError as e:
+            assert str(bad) in str(e)
+
+
+@pytest.mark.parametrize("header, problem", [
+    ("element vertex", "malformed PLY header line 'element vertex'"),
+    ("element vertex -3", "malformed PLY header line 'element vertex -3'"),
+    ("element vertex 2\nproperty float", "malformed PLY header line 'property float'"),
+    ("element vertex 2\nproperty float x\nproperty float x", "unusable properties"),
+    ("element vertex 2\nproperty float x y", "unsupported PLY property 'float x y'")])
+def test_ply_header_lines_that_do_not_parse(tmp_path, header, problem):
+    path = tmp_path / "h.ply"
+    path.write_bytes(f"ply\nformat binary_little_endian 1.0\n{header}\nend_header\n".encode() + b"\0" * 64)
+    with pytest.raises(AssetError, match=problem):
+        read_splats(path)
+
+
+def test_damaged_camera_files_give_asset_errors_only(tmp_path):
+    """poses.json entries of the wrong type or value, and bytes that are not UTF-8, are AssetErrors naming the
+    file (before: AttributeError, ValueError, OverflowError or UnicodeDecodeError)."""
+    from export.cameras import read_poses_json
+
+    good = a_camera().to_dict()
+    cases = [[1], ["a.jpg"], [{**good, "inliers": "many"}], [{**good, "inliers": float("inf")}],
+             [{**good, "width": None}], [{**good, "c2w": [[1, 2]]}], [{**good, "K": "f"}]]
+    path = tmp_path / "poses.json"
+    for rows in cases:
+        path.write_text(json.dumps({"frames": rows}))
+        with pytest.raises(AssetError) as e:
+            read_poses_json(path)
+        assert str(path) in str(e.value)
+    path.write_bytes(b'{"frames": ["\xff\xfe"]}')
+    with pytest.raises(AssetError, match="cannot read cameras"):
+        read_poses_json(path)
+    path.write_text(json.dumps({"frames": [good]}))
+    assert read_poses_json(path)[0].inliers == 321
+
+
 def test_cli_converts_with_cameras(tmp_path):
     s = random_splats(degree=0)
     write_splats(tmp_path / "in.ply", s, up="+z")

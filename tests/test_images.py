@@ -79,3 +79,14 @@ def test_no_exif_focal_is_none(tmp_path):
     path = tmp_path / "plain.png"
     Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(path)
     assert exif_focal_px(path) is None
+
+
+def test_exif_focal_plane_unit_of_another_type_is_ignored(tmp_path):
+    """A FocalPlaneResolutionUnit that is text (a writer's bug) leaves that route unused, and the 35 mm
+    equivalent gives the focal, instead of ``int()`` raising ValueError out of the reader."""
+    from mace_engine.data.exif import exif_focal_px
+
+    path = tmp_path / "odd.jpg"
+    _jpeg_with_exif(path, (400, 300), {0x920A: 4.2, 0xA20E: 1000.0, 0xA210: "cm", 0xA405: 26})
+    f, source = exif_focal_px(path)
+    assert source == "FocalLengthIn35mmFilm" and abs(f - 26 * 500 / np.hypot(36, 24)) < 1e-9

@@ -134,3 +134,6 @@ def validate_frame(f: Frame) -> None:
         raise DatasetError(where, f"frame {f.name!r} has non-positive focal length ({K[0, 0]:g}, {K[1, 1]:g})")
     if f.width <= 0 or f.height <= 0:
         raise DatasetError(where, f"frame {f.name!r} has image size {f.width}x{f.height}")
+    if not np.all(np.isfinite(f.distortion.coeffs())):
+        raise DatasetError(where, f"frame {f.name!r} has a non-finite distortion coefficient "
+                                  f"(k1 k2 p1 p2 k3 = {' '.join(f'{c:g}' for c in f.distortion.coeffs())})")

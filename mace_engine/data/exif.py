@@ -30,7 +30,7 @@ def exif_focal_px(path: Path) -> tuple[float, str] | None:
         ifd = im.getexif().get_ifd(_EXIF_IFD)
     f_mm = _positive(ifd.get(_FOCAL_LENGTH))
     res = _positive(ifd.get(_FOCAL_PLANE_X_RES))
-    unit = _UNIT_MM.get(int(ifd.get(_FOCAL_PLANE_UNIT, 2)))
+    unit = _UNIT_MM.get(_positive(ifd.get(_FOCAL_PLANE_UNIT, 2)))  # 3.0 finds 3; a tuple or text finds nothing
     if f_mm and res and unit:
         px_per_mm = res / unit * w / (_positive(ifd.get(_EXIF_IMAGE_WIDTH)) or w)
         return f_mm * px_per_mm, "FocalLength + FocalPlaneXResolution"

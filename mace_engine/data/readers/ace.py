@@ -90,9 +90,10 @@ def _recorded_up(root: Path) -> str | None:
     if not spec.is_file():
         return None
     try:
-        up = json.loads(spec.read_text()).get("up")
-    except (OSError, ValueError):
+        spec_data = json.loads(spec.read_text())
+    except (OSError, ValueError):  # not our generator's file (ValueError: not UTF-8, or not JSON)
         return None
+    up = spec_data.get("up") if isinstance(spec_data, dict) else None
     return up if up in UP_AXES else None
 
 

@@ -16,6 +16,7 @@ from mace_engine.data.capture import Capture, Frame
 from mace_engine.data.images import image_size
 from mace_engine.data.options import ReadOptions
 from mace_engine.data.paths import resolve_inside
+from mace_engine.data.readers.textfiles import read_text
 from mace_engine.errors import DatasetError
 
 FORMAT = "cambridge"
@@ -34,7 +35,7 @@ def _key(name: str) -> str:
 def read_nvm_focals(path: Path) -> dict[str, float]:
     if not path.is_file():
         raise DatasetError(path, "file is missing (Cambridge focal lengths come from it)")
-    tokens = path.read_text().split("\n")
+    tokens = read_text(path).split("\n")
     lines = [t.strip() for t in tokens]
     if not lines or not lines[0].startswith("NVM_V3"):
         raise DatasetError(path, "not an NVM_V3 file")
@@ -61,7 +62,7 @@ def read(root: Path, options: ReadOptions = ReadOptions()) -> Capture:
         path = root / fname
         if not path.is_file():
             continue
-        for lineno, line in enumerate(path.read_text().splitlines()[3:], 4):
+        for lineno, line in enumerate(read_text(path).splitlines()[3:], 4):
             if not line.strip():
                 continue
             e = line.split()

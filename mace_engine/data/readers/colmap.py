@@ -7,6 +7,7 @@ Layout: ``ROOT/images/`` plus the model in ``ROOT/sparse/0/``, ``ROOT/sparse/`` 
 """
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from export.conventions import COLMAP_PIXEL_OFFSET, invert_rigid, matrix_to_quat
 from mace_engine.data.capture import Capture, Distortion, Frame
 from mace_engine.data.options import ReadOptions
 from mace_engine.data.paths import resolve_inside
+from mace_engine.data.readers.textfiles import read_text
 from mace_engine.errors import DatasetError
 
 FORMAT = "colmap"
@@ -88,7 +90,7 @@ def K_to_camera(K_33: np.ndarray, width: int, height: int, dist: Distortion) -> 
 
 def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
     cams = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -107,7 +109,7 @@ def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
 def _read_images_txt(path: Path) -> list[tuple[int, np.ndarray, np.ndarray, int, str]]:
     """(image_id, qvec_wxyz, tvec, camera_id, name) per image; the POINTS2D line after each is skipped."""
     out = []
-    lines = path.read_text().splitlines()
+    lines = read_text(path).splitlines()
     i = 0
     while i < len(lines):
         line = lines[i].strip()
@@ -150,6 +152,7 @@ def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
 def _read_images_bin(path: Path) -> list[tuple[int, np.ndarray, np.ndarray, int, str]]:
     out = []
     with open(path, "rb") as fid:
+        size = os.fstat(fid.fileno()).st_size
         (n,) = _unpack(fid, "Q", path)
         for _ in range(n):
             image_id, qw, qx, qy, qz, tx, ty, tz, cam_id = _unpack(fid, "idddddddi", path)
@@ -159,8 +162,14 @@ def _read_images_bin(path: Path) -> list[tuple[int, np.ndarray, np.ndarray, int,
                     raise DatasetError(path, "file is truncated")
                 name += c
             (n_pts,) = _unpack(fid, "Q", path)
+            try:
+                text = name.decode("utf-8")
+            except UnicodeDecodeError:
+                raise DatasetError(path, f"image {image_id}: its name is not UTF-8 ({bytes(name[:40])!r})") from None
+            if 24 * n_pts > size - fid.tell():
+                raise DatasetError(path, f"file is truncated (image {text!r}: {n_pts} 2D points past its end)")
             fid.seek(24 * n_pts, 1)  # x, y (double) + point3D_id (int64) per 2D point
-            out.append((image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), cam_id, name.decode("utf-8")))
+            out.append((image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), cam_id, text))
     return out
 
 

@@ -19,6 +19,7 @@ from mace_engine.data.capture import Capture, Distortion, Frame
 from mace_engine.data.images import image_size
 from mace_engine.data.options import ReadOptions
 from mace_engine.data.paths import resolve_inside
+from mace_engine.data.readers.textfiles import read_text
 from mace_engine.errors import DatasetError
 
 FORMAT = "transforms"
@@ -35,11 +36,13 @@ def looks_like(root: Path) -> bool:
 
 def _load_json(path: Path) -> dict:
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        data = json.loads(read_text(path))
+    except json.JSONDecodeError as e:
         raise DatasetError(path, f"not valid JSON ({e})") from None
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise DatasetError(path, "no 'frames' list")
+    if not all(isinstance(fr, dict) for fr in data["frames"]):
+        raise DatasetError(path, "an entry of 'frames' is not an object")
     return data
 
 
@@ -60,6 +63,24 @@ def _frame(root: Path, source: Path, meta: dict, fr: dict, split: str) -> Frame:
     if str(cam["camera_model"] or "OPENCV").upper() in UNSUPPORTED_MODELS:
         raise DatasetError(source, f"frame {name}: camera_model {cam['camera_model']} is not supported")
     image_path = _image_path(root, name, source)
+    try:
+        w, h, K, dist = _intrinsics(cam, image_path, name, source)
+    except (TypeError, ValueError, OverflowError) as e:  # a string, a list or NaN where a number goes
+        raise DatasetError(source, f"frame {name}: an intrinsic is not a usable number ({e})") from None
+    try:
+        c2w_gl = np.array(fr["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(source, f"frame {name}: transform_matrix is not numeric") from None
+    if c2w_gl.shape == (3, 4):
+        c2w_gl = np.vstack([c2w_gl, [0, 0, 0, 1]])
+    if c2w_gl.shape != (4, 4):
+        raise DatasetError(source, f"frame {name}: transform_matrix has shape {c2w_gl.shape}, not 4x4")
+    return Frame(name=name, split=split, image_path=image_path, width=w, height=h, K_33=K,
+                 c2w_44=c2w_opengl_to_opencv(c2w_gl), distortion=dist)
+
+
+def _intrinsics(cam: dict, image_path: Path, name: str, source: Path):
+    """``(w, h, K_33 in OpenCV's pixel convention, distortion)`` of a frame's merged intrinsic keys."""
     if cam["w"] is None or cam["h"] is None:
         w, h = image_size(image_path)
     else:
@@ -77,17 +98,7 @@ def _frame(root: Path, source: Path, meta: dict, fr: dict, split: str) -> Frame:
     cx = float(cam["cx"]) if cam["cx"] is not None else w / 2
     cy = float(cam["cy"]) if cam["cy"] is not None else h / 2
     K = np.array([[fx, 0, cx - COLMAP_PIXEL_OFFSET], [0, fy, cy - COLMAP_PIXEL_OFFSET], [0, 0, 1]])
-    try:
-        c2w_gl = np.array(fr["transform_matrix"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DatasetError(source, f"frame {name}: transform_matrix is not numeric") from None
-    if c2w_gl.shape == (3, 4):
-        c2w_gl = np.vstack([c2w_gl, [0, 0, 0, 1]])
-    if c2w_gl.shape != (4, 4):
-        raise DatasetError(source, f"frame {name}: transform_matrix has shape {c2w_gl.shape}, not 4x4")
-    dist = Distortion(**{k: float(cam[k] or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")})
-    return Frame(name=name, split=split, image_path=image_path, width=w, height=h, K_33=K,
-                 c2w_44=c2w_opengl_to_opencv(c2w_gl), distortion=dist)
+    return w, h, K, Distortion(**{k: float(cam[k] or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")})
 
 
 def read(root: Path, options: ReadOptions = ReadOptions()) -> Capture:

@@ -1,0 +1,178 @@
+"""Seeded damage to every file the project reads, counting what each reader raises.
+
+    python scripts/damaged_inputs.py [--trials N] [--skip-usdc-flips]
+
+For each splat format (written by ``export``), for ``poses.json`` and for the dataset layouts built from a
+small capture (COLMAP text and binary, ``transforms.json``), N copies are cut short or have bytes (or JSON
+values) overwritten, and each is read. A reader should return or raise its own error (``AssetError``,
+``DatasetError``); any other exception is a defect, counted by type and listed with its last frame. The
+dataset part needs ``../shared/data/strecha/fountain-P11`` (skipped without it). Results log, "Damaged inputs".
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import random
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from export.cameras import CameraRecord, read_poses_json  # noqa: E402
+from export.errors import AssetError  # noqa: E402
+from export.io import read_splats, write_splats  # noqa: E402
+from export.splats import SplatSet  # noqa: E402
+from mace_engine.errors import MaceError  # noqa: E402
+
+SPLAT_SUFFIXES = (".ply", ".glb", ".gltf", ".usda", ".usdc", ".usdz", ".splat")
+ODD_VALUES = [None, "x", -1, 0, 1e300, [], {}, [1, 2], True, 10 ** 30, float("nan"), "../../etc/passwd"]
+
+
+def damaged_bytes(data: bytes, trial: int, cut_only: bool = False) -> bytes:
+    """Trial ``trial``'s damage: every third a cut, else 1-19 bytes overwritten anywhere or in the first 400."""
+    r, b = random.Random(trial), bytearray(data)
+    if trial % 3 == 0 or cut_only:
+        return bytes(b[:r.randrange(1, len(b))])
+    span = len(b) if trial % 3 == 1 else min(len(b), 400)
+    for _ in range(r.randrange(1, 20)):
+        b[r.randrange(span)] = r.randrange(256)
+    return bytes(b)
+
+
+class Tally:
+    def __init__(self):
+        self.defects = collections.Counter()
+        self.where: dict = {}
+        self.slow: list[str] = []
+
+    def run(self, label: str, read, expected) -> None:
+        t0 = time.perf_counter()
+        try:
+            read()
+        except expected:
+            pass
+        except Exception as e:  # what this script is for: anything a reader should not raise
+            key = (label, type(e).__name__)
+            self.defects[key] += 1
+            self.where.setdefault(key, traceback.format_exception(e)[-2].strip().splitlines()[0])
+        if time.perf_counter() - t0 > 2.0:
+            self.slow.append(f"{label}: {time.perf_counter() - t0:.1f} s")
+
+
+def splat_files(work: Path, trials: int, tally: Tally, skip_usdc_flips: bool) -> None:
+    rng = np.random.default_rng(0)
+    n = 40
+    q = rng.normal(size=(n, 4))
+    s = SplatSet(rng.normal(size=(n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(0.01, 0.5, (n, 3)),
+                 rng.uniform(0.01, 0.99, n), rng.normal(size=(n, 4, 3)) * 0.5).checked()
+    cam = CameraRecord("a.jpg", np.array([[100.0, 0, 32], [0, 100, 24], [0, 0, 1]]), 64, 48, np.eye(4), inliers=5)
+    for suffix in SPLAT_SUFFIXES:
+        good, bad = work / f"good{suffix}", work / f"bad{suffix}"
+        write_splats(good, s, [] if suffix == ".splat" else [cam])
+        data = good.read_bytes()
+        for t in range(trials):
+            bad.write_bytes(damaged_bytes(data, t, cut_only=skip_usdc_flips and suffix == ".usdc"))
+            tally.run(suffix, lambda: read_splats(bad), AssetError)
+
+
+def camera_files(work: Path, trials: int, tally: Tally) -> None:
+    good = {"frames": [{"name": "a.png", "K": [[100.0, 0, 32], [0, 100, 24], [0, 0, 1]], "width": 64, "height": 48,
+                        "c2w": np.eye(4).tolist(), "status": "localized", "inliers": 120, "expert": 1}]}
+    path = work / "poses.json"
+    text = json.dumps(good)
+    for t in range(trials):
+        r = random.Random(t)
+        if t % 2:
+            path.write_bytes(damaged_bytes(text.encode(), t))
+        else:
+            d = json.loads(text)
+            key = r.choice(list(d["frames"][0]) + ["frame"])
+            if key == "frame":
+                d["frames"][0] = r.choice(ODD_VALUES)
+            else:
+                d["frames"][0][key] = r.choice(ODD_VALUES)
+            path.write_text(json.dumps(d))
+        tally.run("poses.json", lambda: read_poses_json(path), AssetError)
+
+
+def dataset_files(work: Path, trials: int, tally: Tally) -> None:
+    from mace_engine.data import load_capture
+    from mace_engine.data.options import ReadOptions
+    from mace_engine.data.readers import colmap, transforms
+
+    src_root = REPO.parent / "shared" / "data" / "strecha" / "fountain-P11"
+    if not src_root.is_dir():
+        logging.warning("no %s: the dataset part is skipped", src_root)
+        return
+    src = load_capture(src_root)
+
+    def linked(root: Path, sub: str) -> Path:
+        for f in src.frames:
+            link = root / sub / f.name
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(f.image_path)
+        return root
+
+    layouts = {}
+    for binary in (False, True):
+        root = linked(work / f"colmap_{'bin' if binary else 'txt'}", "images")
+        colmap.write(src, root / "sparse" / "0", binary=binary)
+        layouts[root.name] = (root, sorted((root / "sparse" / "0").iterdir()))
+    root = linked(work / "transforms", ".")
+    transforms.write(src, root / "transforms.json")
+    layouts["transforms"] = (root, [root / "transforms.json"])
+    opts = ReadOptions(test_every=2)
+    for name, (root, files) in layouts.items():
+        originals = {p: p.read_bytes() for p in files}
+        for t in range(trials):
+            p = random.Random(t).choice(files)
+            if name == "transforms" and t % 2:  # a JSON value of the wrong kind
+                d = json.loads(originals[p])
+                r = random.Random(t)
+                target = d if r.random() < 0.3 else r.choice(d["frames"])
+                target[r.choice(list(target) + ["fl_x", "w", "k1"])] = r.choice(ODD_VALUES)
+                p.write_text(json.dumps(d))
+            else:
+                p.write_bytes(damaged_bytes(originals[p], t))
+            tally.run(name, lambda: load_capture(root, opts), MaceError)
+            p.write_bytes(originals[p])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=60, help="damaged copies per file kind (default 60)")
+    ap.add_argument("--skip-usdc-flips", action="store_true",
+                    help="only cut .usdc files short (overwritten bytes can make usd-core take 10-16 GB)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("export").setLevel(logging.ERROR)
+    warnings.simplefilter("ignore")  # PIL and USD warn about what they skip
+    tally = Tally()
+    work = Path(tempfile.mkdtemp(prefix="damaged_"))
+    try:
+        splat_files(work, args.trials, tally, args.skip_usdc_flips)
+        camera_files(work, args.trials, tally)
+        dataset_files(work, args.trials, tally)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"{args.trials} damaged copies per file kind")
+    for (label, kind), count in sorted(tally.defects.items()):
+        print(f"DEFECT {label}: {count} x {kind} at {tally.where[(label, kind)]}")
+    for line in tally.slow:
+        print(f"slow   {line}")
+    print(f"{sum(tally.defects.values())} defects")
+    return 1 if tally.defects else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
