@@ -2,7 +2,7 @@
 
     python scripts/damaged_inputs.py [--trials N] [--skip-usdc-flips]
 
-For each splat format (written by ``export``), for ``poses.json`` and for the dataset layouts built from a
+For each splat format (written by ``export``), for ``poses.json``, for a ``.mace`` map and for the dataset layouts built from a
 small capture (COLMAP text and binary, ``transforms.json``), N copies are cut short or have bytes (or JSON
 values) overwritten, and each is read. A reader should return or raise its own error (``AssetError``,
 ``DatasetError``); any other exception is a defect, counted by type and listed with its last frame. The
@@ -105,6 +105,33 @@ def camera_files(work: Path, trials: int, tally: Tally) -> None:
         tally.run("poses.json", lambda: read_poses_json(path), AssetError)
 
 
+def map_files(work: Path, trials: int, tally: Tally) -> None:
+    import torch
+
+    from mace_engine.model.head import ExpertHead, HeadConfig
+    from mace_engine.model.mapfile import SceneMap, content_digest, load_map, save_map
+
+    torch.manual_seed(0)
+    m = SceneMap(encoder={"spec": "xfeat", "channels": 64, "weights_sha256": "0" * 64}, short_side=240,
+                 experts=[ExpertHead(HeadConfig(64, 32, 1, 3), torch.randn(3, 3))], scene={"unit": "m"})
+    good, bad = work / "good.mace", work / "bad.mace"
+    save_map(m, good)
+    data, digest = good.read_bytes(), torch.load(good, weights_only=True)["digest"]
+    intact = 0
+
+    def read() -> None:
+        nonlocal intact
+        load_map(bad)
+        if content_digest(torch.load(bad, weights_only=True)) != digest:
+            raise AssertionError("a damaged map loaded with other content")
+        intact += 1  # the damage missed the content (a zip CRC, the pickle's protocol byte)
+
+    for t in range(trials):
+        bad.write_bytes(damaged_bytes(data, t))
+        tally.run(".mace", read, MaceError)
+    print(f".mace: {intact} of {trials} damaged maps loaded, their content intact; the rest refused")
+
+
 def dataset_files(work: Path, trials: int, tally: Tally) -> None:
     from mace_engine.data import load_capture
     from mace_engine.data.options import ReadOptions
@@ -162,6 +189,7 @@ def main() -> int:
     try:
         splat_files(work, args.trials, tally, args.skip_usdc_flips)
         camera_files(work, args.trials, tally)
+        map_files(work, args.trials, tally)
         dataset_files(work, args.trials, tally)
     finally:
         shutil.rmtree(work, ignore_errors=True)

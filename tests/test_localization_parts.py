@@ -14,7 +14,7 @@ from mace_engine.errors import MaceError
 from mace_engine.localize.metrics import pose_errors, rotation_error_deg, summarize
 from mace_engine.localize.pnp import PnPConfig, solve_pnp
 from mace_engine.model.head import ExpertHead, HeadConfig, head_from_state_dict
-from mace_engine.model.mapfile import SceneMap, load_map, save_map
+from mace_engine.model.mapfile import SceneMap, content_digest, load_map, save_map
 from mace_engine.train.augment import AugmentConfig, augment
 from mace_engine.train.buffer import valid_cells
 from mace_engine.train.loss import LossConfig, reprojection_loss, reprojection_loss_per_cell, soft_clamp_width
@@ -315,7 +315,26 @@ def test_map_file_round_trip_and_corruption(tmp_path):
     torch.save({"hello": 1}, other)
     with pytest.raises(MaceError, match="not a .mace map"):
         load_map(other)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mace", "other.mace", "scene.mace"]  # no temp files
+    # One bit flipped in a stored weight: torch.load reads the zip without its CRCs, so only the map's own
+    # digest tells; so does a changed setting. A map saved without a digest (before them) still loads.
+    data = path.read_bytes()
+    weight = h.state_dict()["fc1.weight"].half().reshape(-1)[100:104].numpy().tobytes()
+    assert data.count(weight) == 1
+    flipped = tmp_path / "flipped.mace"
+    flipped.write_bytes(data.replace(weight, bytes([weight[0] ^ 0x04]) + weight[1:]))
+    with pytest.raises(MaceError, match="flipped.mace: map file is damaged"):
+        load_map(flipped)
+    d = torch.load(path, weights_only=True)
+    assert d["digest"] == content_digest(d) and len(d["digest"]) == 64
+    d["short_side"] = 241
+    torch.save(d, tmp_path / "edited.mace")
+    with pytest.raises(MaceError, match="edited.mace: map file is damaged"):
+        load_map(tmp_path / "edited.mace")
+    del d["digest"]
+    torch.save(d, tmp_path / "old.mace")
+    assert load_map(tmp_path / "old.mace").short_side == 241
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mace", "edited.mace", "flipped.mace", "old.mace",
+                                                          "other.mace", "scene.mace"]  # no temp files
 
 
 def test_decoder_centres_follow_the_camera_count():

@@ -399,10 +399,11 @@ def test_mapping_with_gate_knn_keeps_a_memory_and_routes_training_images_without
 
 def test_a_map_whose_codebook_does_not_fit_its_gate_is_a_clear_error(k2_map, tmp_path):
     from mace_engine.errors import MaceError
-    from mace_engine.model.mapfile import load_map
+    from mace_engine.model.mapfile import content_digest, load_map
 
     d = torch.load(k2_map, weights_only=True)
     d["gate"]["state_dict"]["words_WC"] = d["gate"]["state_dict"]["words_WC"][:4]  # fc1 still takes 32 words
+    d["digest"] = content_digest(d)  # a map written so, not one damaged on the way (that is the digest's error)
     torch.save(d, tmp_path / "bad.mace")
     with pytest.raises(MaceError, match="bad.mace: gate weights do not describe a gate"):
         load_map(tmp_path / "bad.mace")

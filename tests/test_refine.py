@@ -10,7 +10,7 @@ from mace_engine.localize.metrics import pose_errors
 from mace_engine.localize.refine import RefineConfig, guided_matches, refine_pose
 from mace_engine.model.head import ExpertHead, HeadConfig
 from mace_engine.model.landmarks import Landmarks
-from mace_engine.model.mapfile import SceneMap, load_map, save_map
+from mace_engine.model.mapfile import SceneMap, content_digest, load_map, save_map
 from mace_engine.train.triangulate import FramePoints
 
 K_33 = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
@@ -91,6 +91,7 @@ def test_landmarks_travel_in_the_map_file(tmp_path):
     # A map whose landmark arrays do not fit together is a clear error, not a crash later.
     d = torch.load(tmp_path / "m.mace", weights_only=True)
     d["landmarks"]["frame_L"] = d["landmarks"]["frame_L"] + 7
+    d["digest"] = content_digest(d)  # written so (by another tool, say), not damaged on the way
     torch.save(d, tmp_path / "bad.mace")
     with pytest.raises(MaceError, match="bad.mace: landmarks are malformed"):
         load_map(tmp_path / "bad.mace")

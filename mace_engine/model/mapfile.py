@@ -7,13 +7,18 @@ are not stored), ``short_side`` (working resolution), ``experts`` (head state_di
 is read back from them), ``gate`` (None until MACE), ``config`` (training settings), ``scene`` (unit,
 mapping cameras: name, K, size, camera-to-world in OpenCV axes, expert), ``stats`` (timings),
 ``landmarks`` (optional: the triangulated keypoints the localizer's keypoint refinement matches,
-``model.landmarks``; maps without them localize without refinement). Written atomically.
+``model.landmarks``; maps without them localize without refinement), ``digest`` (SHA-256 of everything
+else, ``content_digest``: ``torch.load`` reads a zip without checking its CRCs, so a flipped bit in a copied map
+would otherwise load as silently different weights; maps from before it have none). Written atomically.
 """
 from __future__ import annotations
 
+import hashlib
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mace_engine.atomic import atomic_file
@@ -23,6 +28,39 @@ from mace_engine.model.head import ExpertHead, head_from_state_dict
 from mace_engine.model.landmarks import Landmarks
 
 FORMAT, VERSION = "mace-map", 1
+log = logging.getLogger(__name__)
+
+
+def content_digest(d) -> str:
+    """SHA-256 (hex) of a map dict's content, ``digest`` left out: every key, every value's type and value,
+    every tensor's dtype, shape and bytes, in an order independent of the dict's (keys sorted)."""
+    h = hashlib.sha256()
+
+    def feed(v) -> None:
+        if isinstance(v, dict):
+            keys = sorted((k for k in v if v is not d or k != "digest"), key=str)
+            h.update(b"{%d" % len(keys))
+            for k in keys:
+                feed(str(k))
+                feed(v[k])
+        elif isinstance(v, (list, tuple)):
+            h.update(b"[%d" % len(v))
+            for x in v:
+                feed(x)
+        elif isinstance(v, torch.Tensor):
+            t = v.detach().cpu().contiguous()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(v, np.generic):  # a numpy scalar: as the Python number (its repr varies by numpy version)
+            feed(v.item())
+        elif isinstance(v, np.ndarray):
+            h.update(f"A{v.dtype.str}{v.shape}".encode())
+            h.update(np.ascontiguousarray(v).tobytes())
+        else:  # None, bool, int, float, str: their type and repr (repr of a float round-trips exactly)
+            h.update(f"{type(v).__name__}:{v!r};".encode())
+
+    feed(d)
+    return h.hexdigest()
 
 
 @dataclass
@@ -54,8 +92,10 @@ class SceneMap:
 
 
 def save_map(m: SceneMap, path: Path) -> None:
+    d = m.to_dict()
+    d["digest"] = content_digest(d)
     with atomic_file(Path(path)) as f:
-        torch.save(m.to_dict(), f)
+        torch.save(d, f)
 
 
 def load_map(path: Path) -> SceneMap:
@@ -71,6 +111,11 @@ def load_map(path: Path) -> SceneMap:
         raise MaceError(f"{path}: not a .mace map file (no format tag)")
     if d.get("version", 0) > VERSION:
         raise MaceError(f"{path}: map version {d['version']} is newer than this engine reads ({VERSION})")
+    if d.get("digest") is None:
+        log.debug("%s: a map from before content digests; not checked", path)
+    elif content_digest(d) != d["digest"]:
+        raise MaceError(f"{path}: map file is damaged (its content does not match the SHA-256 digest it was saved "
+                        "with); copy it again or rebuild it")
     try:
         experts = [head_from_state_dict({k: v.float() for k, v in sd.items()}) for sd in d["experts"]]
     except (KeyError, RuntimeError, ValueError) as e:
