@@ -70,6 +70,20 @@ def localized_lines(frames: dict) -> list[str]:
     return out
 
 
+#: The paired table's columns the report shows (``bench.paired``; the JSON has them all).
+PAIRED_SHOWN = ["a", "b", "both", "only_a", "only_b", "neither", "median_t_cm_a", "median_t_cm_b",
+                "shared_median_t_cm_a", "shared_median_t_cm_b", "a_closer", "b_closer", "same"]
+
+
+def paired_lines(paired: list[dict] | None) -> list[str]:
+    """MACE against each other row query by query (the bench's ``paired``), or nothing where it has none."""
+    if not paired:
+        return []
+    return ["Query by query (`bench.paired`): queries both / only one / neither localize, the medians over all "
+            "(failures infinite) and over the queries both localize (cm), and on those how often each is closer "
+            "by more than 1 %:", "", markdown_table(paired, PAIRED_SHOWN)]
+
+
 def _baseline_lines(b: dict | None) -> list[str]:
     if not b:
         return []
@@ -99,7 +113,7 @@ def write_report(out: Path, result: dict, loc_table: dict, capture, baseline_his
           "Poker runs the MACE map's experts, all of them, and keeps the most inliers. "
           "`active_mb`: weights used per query. Medians count a query that is not localized as infinitely "
           "wrong (`inf` when fewer than half are localized); over the localized ones:", "",
-          *localized_lines(loc_table["frames"]), "",
+          *localized_lines(loc_table["frames"]), "", *paired_lines(loc_table.get("paired")),
           "![routing](routing.png)", "", "![error CDF](error_cdf.png) ![error by expert](error_by_expert.png)", "",
           "## Gaussian splats (feed-forward head, frozen MACE localizer)", "",
           f"- input views: {_fmt(s['input_view'])}", f"- held-out views: {_fmt(s['heldout_view'])}",

@@ -1,0 +1,51 @@
+"""The demo's report (``report.md`` / ``report.html`` and its figures) from a demo run's results: the writer
+the main job ends with, on made-up numbers so it runs in a second (the demo itself takes 12 minutes and more)."""
+import json
+
+import numpy as np
+
+from mace_engine.bench.localization import COLUMNS
+from mace_engine.bench.paired import paired_rows
+from mace_engine.data.capture import Capture, Frame
+from mace_engine.demo.report import write_report
+
+
+def _capture(tmp_path, n_train=4, n_test=3) -> Capture:
+    K = np.array([[100.0, 0, 79.5], [0, 100.0, 59.5], [0, 0, 1]])
+    frames = [Frame(f"{split}/{i:04d}.png", split, tmp_path / f"{split}_{i}.png", 160, 120, K, np.eye(4))
+              for split, n in (("train", n_train), ("test", n_test)) for i in range(n)]
+    return Capture(root=tmp_path, format="ace", frames=frames)
+
+
+def _frames(errors_cm):
+    return [{"name": f"test/{i:04d}.png", "localized": e is not None, "t_err_cm": e, "r_err_deg": None if e is None else 0.1,
+             "expert": i % 2} for i, e in enumerate(errors_cm)]
+
+
+def test_report_shows_the_tables_figures_and_paired_comparison(tmp_path):
+    out = tmp_path / "demo"
+    (out / "splats").mkdir(parents=True)
+    (out / "splats" / "history.json").write_text(json.dumps([{"t_s": 6.0 * i, "psnr": 20.0 + i} for i in range(20)]))
+    frames = {"ACE": _frames([3.0, None, 5.0]), "MACE": _frames([2.5, 4.0, 5.0]), "Poker": _frames([2.5, 4.0, 5.0])}
+    loc_table = {"rows": [{"method": m, "median_t_cm": 4.0} for m in frames], "frames": frames,
+                 "paired": paired_rows(frames)}
+    view = {"psnr": 31.2, "ssim": 0.91, "n": 4}
+    result = {"preset": "tiny", "localization": loc_table["rows"],
+              "splat": {"input_view": view, "heldout_view": None, "steps": 50, "train_s": 60.0, "n_gaussians": 1234,
+                        "lpips": None},
+              "splat_baseline": None, "assets": {"ply": {"path": str(out / "assets" / "scene.ply"), "mb": 1.5}},
+              "blend": {"ok": True, "message": ["scene.blend: 3 cameras"]}, "timings": {"total_s": 100.0}}
+    write_report(out, result, loc_table, _capture(tmp_path))
+    md = (out / "report.md").read_text()
+    assert md.startswith("# MACE demo: synthetic `tiny` scene") and "4 mapping frames, 3 query frames (160x120)" in md
+    assert "| " + " | ".join(COLUMNS) + " |" in md
+    assert "- ACE: 2 of 3 localized" in md and "- MACE: 3 of 3 localized" in md
+    # MACE against ACE: both localize 2, only MACE 1; on the shared two MACE is closer once (2.5 vs 3.0)
+    assert "| MACE | ACE | 2 | 1 | 0 | 0 | 4 | 5 | 3.75 | 4 | 1 | 0 | 1 |" in md
+    assert "| MACE | Poker | 3 | 0 | 0 | 0 | 4 | 4 | 4 | 4 | 0 | 0 | 3 |" in md
+    assert "`assets/scene.ply` (1.5 MB)" in md and "ok scene.blend: 3 cameras" in md
+    for png in ("error_cdf.png", "error_by_expert.png", "psnr_vs_time.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"({png})" in md
+    page = (out / "report.html").read_text()
+    assert page.count("<table>") == 2 and '<img alt="error CDF" src="error_cdf.png"' in page
+    assert "<td>MACE</td><td>ACE</td><td>2</td>" in page
