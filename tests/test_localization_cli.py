@@ -31,6 +31,11 @@ def test_info_on_a_map(tiny_map):
     # 50 centres asked, at most one per 4 cameras: the tiny scene's 160 mapping cameras give 40
     assert s["experts"] == 1 and s["decoder_centres"] == 40 and s["short_side"] == 120
     assert 1.0 < s["file_mb"] < 10.0
+    # the content digest it was checked against, the one the file holds
+    import torch
+
+    assert s["digest_sha256"] == torch.load(tiny_map, weights_only=True)["digest"]
+    assert f"content  SHA-256 {s['digest_sha256']} (checked)" in r.stdout
 
 
 def test_eval_json_contract_and_pose_lines(tiny_map, tiny_scene, tmp_path):

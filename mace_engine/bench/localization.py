@@ -131,7 +131,7 @@ def _with_memoryless_gate(maps: dict[str, SceneMap], map_mb: dict[str, float]):
     m = maps.get("MACE")
     if m is None or m.gate is None or memory_summary(m.gate["state_dict"]) is None:
         return maps, map_mb
-    bare = dataclasses.replace(m, gate={**m.gate, "state_dict": without_memory(m.gate["state_dict"])})
+    bare = dataclasses.replace(m, gate={**m.gate, "state_dict": without_memory(m.gate["state_dict"])}, digest=None)
     return {**maps, MEMORYLESS: bare}, {**map_mb, MEMORYLESS: map_mb["MACE"]}
 
 

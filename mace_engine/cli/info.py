@@ -68,6 +68,7 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
             "mapping_s": m.stats.get("mapping_s"), "config": m.config,
+            "digest_sha256": m.digest,  # checked on load; None: a map from before content digests
             **({"mapping_cameras_list": cams} if cameras else {})}
 
 
@@ -109,7 +110,9 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
                                                      if s["landmarks"] else " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
           f"{s['unit']}; working short side {s['short_side']} px\n"
-          f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}")
+          f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}\n"
+          f"content  " + (f"SHA-256 {s['digest_sha256']} (checked)" if s["digest_sha256"]
+                          else "no digest (a map from before them: not checked)"))
     return 0
 
 

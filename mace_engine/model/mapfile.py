@@ -73,6 +73,9 @@ class SceneMap:
     stats: dict = field(default_factory=dict)
     gate: dict | None = None
     landmarks: Landmarks | None = None
+    #: The SHA-256 of the file's content it was loaded with and checked against (None: a map built here and
+    #: not yet saved, or a file from before digests). Not part of ``to_dict``: ``save_map`` computes it anew.
+    digest: str | None = None
 
     @property
     def map_config(self) -> dict:
@@ -132,4 +135,5 @@ def load_map(path: Path) -> SceneMap:
         except (KeyError, AttributeError, TypeError, ValueError) as e:
             raise MaceError(f"{path}: landmarks are malformed ({e})") from None
     return SceneMap(encoder=d["encoder"], short_side=int(d["short_side"]), experts=experts, config=d.get("config", {}),
-                    scene=d.get("scene", {}), stats=d.get("stats", {}), gate=d.get("gate"), landmarks=landmarks)
+                    scene=d.get("scene", {}), stats=d.get("stats", {}), gate=d.get("gate"), landmarks=landmarks,
+                    digest=d.get("digest"))
