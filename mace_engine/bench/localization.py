@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from mace_engine.bench import LOCALIZATION_VARIANTS
+from mace_engine.bench.paired import NOTE as PAIRED_NOTE
 from mace_engine.bench.paired import paired_rows
 from mace_engine.data import Capture, load_capture
 from mace_engine.encoders import make_encoder
@@ -182,6 +183,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             cfg.train, iterations=mc["train"]["iterations"], batch=mc["train"]["batch"], bf16=mc["train"]["bf16"]))
         experts = len(maps["MACE"].experts) if "MACE" in maps else experts
     rows, results = evaluate_maps(maps, map_mb, capture, encoder, refine_ablation, fallback)
+    frames = {k: v["frames"] for k, v in results.items()}
     if figure is not None and "MACE" in maps:
         plot_routing(maps["MACE"], results["MACE"], results.get("MACE w/o ALF-LB"), capture, figure)
     return {"benchmark": "localization", "data": str(data), "machine": platform.processor() or platform.machine(),
@@ -189,8 +191,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
             "width": cfg.width, **_gate_settings(maps),
             "precision": precision_name(cfg.train.bf16), "experts": experts,
             "short_side": next(iter(maps.values())).short_side, "rows": rows,
-            "paired": paired_rows({k: v["frames"] for k, v in results.items()}),
-            "frames": {k: v["frames"] for k, v in results.items()},
+            "paired": paired_rows(frames), "frames": frames,
             "notes": ["Poker runs the MACE map's experts (same weights, all of them) and keeps the most inliers",
                       "latency: every map is built first, then each query is localized by every row in turn "
                       "(order rotating), so the latencies share the machine's state",
@@ -204,9 +205,7 @@ def run_localization_bench(data: Path, cfg: MapConfig, experts: int, figure: Pat
                       "poses where the keypoint refinement held)",
                       "every row refines its expert's pose on the map's landmarks (localize.refine) unless it says "
                       "'w/o refinement': those are the same maps and routing with the experts' PnP poses only",
-                      "paired: two rows query by query (bench.paired): queries both / only one / neither localize, "
-                      "medians over all (failures infinite) and over the queries both localize, and on those how often "
-                      "each is closer by more than 1 %"]
+                      PAIRED_NOTE]
             + ([f"maps from {from_maps} (mapping_s and precision: the run that built them)"] if from_maps else [])}
 
 

@@ -24,6 +24,11 @@ SAME_REL = 0.01
 DEFAULT_PAIRS = (("MACE", "ACE"), ("MACE", "Poker"), ("MACE", "MACE w/o ALF-LB"), ("MACE", "MACE w/o decoder"),
                  ("MACE w/o refinement", "ACE w/o refinement"))
 
+#: What the table says, for the notes of every report that shows it.
+NOTE = ("paired: two rows query by query (bench.paired): queries both / only one / neither localize, the medians "
+        "over all (median_t_cm_*, failures infinite, as the bench's table) and over the queries both localize "
+        "(shared_*), and on those how often each is closer by more than 1 % (a_closer / b_closer)")
+
 COLUMNS = ["a", "b", "queries", "both", "only_a", "only_b", "neither", "median_t_cm_a", "median_t_cm_b",
            "ratio_t", "shared_median_t_cm_a", "shared_median_t_cm_b", "shared_ratio_t", "shared_median_r_deg_a",
            "shared_median_r_deg_b", "a_closer", "b_closer", "same"]

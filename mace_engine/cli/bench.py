@@ -151,7 +151,7 @@ def run_localization(args: argparse.Namespace) -> int:
 
 
 def run_paired(args: argparse.Namespace) -> int:
-    from mace_engine.bench.paired import COLUMNS, paired_from_benches
+    from mace_engine.bench.paired import COLUMNS, NOTE, paired_from_benches
     from mace_engine.errors import MaceError
 
     results = []
@@ -166,14 +166,11 @@ def run_paired(args: argparse.Namespace) -> int:
         if not pairs or any(len(p) != 2 or not all(p) for p in pairs):
             raise MaceError(f"--pairs: expected 'A:B,...' (row names), got {args.pairs!r}")
     rows = paired_from_benches(results, pairs)
-    sources = ", ".join(src for src, _ in results)
+    sources = [src for src, _ in results]
     if not rows:
-        raise MaceError(f"{sources}: none of the default pairs' rows are in it; name them with --pairs A:B")
-    out = {"benchmark": "paired", "sources": [src for src, _ in results], "rows": rows,
-           "notes": ["median_t_cm_*: over all queries, a failure counting as infinite (as the bench's table); "
-                     "shared_*: over the queries both rows localize; a_closer / b_closer: shared queries where one "
-                     "translation error is below the other's by more than 1 %"]}
-    print(write_report(out, COLUMNS, args.json, args.markdown, f"Query by query: {sources}"))
+        raise MaceError(f"{', '.join(sources)}: none of the default pairs' rows are in it; name them with --pairs A:B")
+    out = {"benchmark": "paired", "sources": sources, "rows": rows, "notes": [NOTE]}
+    print(write_report(out, COLUMNS, args.json, args.markdown, f"Query by query: {', '.join(sources)}"))
     return 0
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from mace_engine.atomic import atomic_file
 from mace_engine.bench.localization import COLUMNS
+from mace_engine.bench.paired import NOTE as PAIRED_NOTE
 from mace_engine.bench.report import markdown_table
 from mace_engine.bench.splat_speed import plot_curves
 
@@ -79,9 +80,7 @@ def paired_lines(paired: list[dict] | None) -> list[str]:
     """MACE against each other row query by query (the bench's ``paired``), or nothing where it has none."""
     if not paired:
         return []
-    return ["Query by query (`bench.paired`): queries both / only one / neither localize, the medians over all "
-            "(failures infinite) and over the queries both localize (cm), and on those how often each is closer "
-            "by more than 1 %:", "", markdown_table(paired, PAIRED_SHOWN)]
+    return [f"Query by query ({PAIRED_NOTE}; cm):", "", markdown_table(paired, PAIRED_SHOWN)]
 
 
 def _baseline_lines(b: dict | None) -> list[str]:
