@@ -112,12 +112,14 @@ def read_ply_vertices(path: Path) -> tuple[np.ndarray, list[str]]:
         except ValueError as e:  # e.g. two properties of one name
             raise AssetError(path, f"PLY element {name!r} has unusable properties ({e})") from None
         if name == "vertex":
+            have = path.stat().st_size - offset - skip
+            if count * dtype.itemsize > have:  # before allocating: a damaged count can ask for hundreds of GB
+                raise AssetError(path, f"PLY is truncated: the header says {count} vertices of {dtype.itemsize} "
+                                       f"bytes, the file has {max(have, 0)} bytes for them")
             try:
                 v = np.fromfile(path, dtype=dtype, count=count, offset=offset + skip)
             except ValueError as e:
                 raise AssetError(path, f"PLY data unreadable ({e})") from None
-            if len(v) != count:
-                raise AssetError(path, f"PLY is truncated: {len(v)} of {count} vertices")
             return v, comments
         skip += dtype.itemsize * count
     raise AssetError(path, "PLY has no vertex element")

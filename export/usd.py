@@ -12,16 +12,19 @@ and the exact K rides in the camera's customData ``mace:K``.
 from __future__ import annotations
 
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from . import cameras as cams_mod
+from . import usd_process
 from .atomic import atomic_path
 from .cameras import CameraRecord
 from .conventions import CV_TO_GL_44, centred_intrinsics, wxyz_to_xyzw, xyzw_to_wxyz
 from .errors import AssetError
+from .memory_cap import LIMIT_ENV, GiB
 from .splats import SplatSet
 
 SENSOR_WIDTH_MM = 36.0
@@ -83,9 +86,22 @@ def _author(stage, s: SplatSet, cameras: list[CameraRecord], R_33: np.ndarray, m
             prim.SetCustomDataByKey("mace:expert", int(c.expert))
 
 
+def require_pxr() -> None:
+    """Raise ImportError, saying what to install, unless this Python's ``pxr`` has the 3DGS schema (usd-core
+    >= 26.03; a Blender's own USD may be older)."""
+    try:
+        from pxr import Usd, UsdVol
+    except ImportError as e:
+        raise ImportError(f"USD files need usd-core's pxr module (>= 26.03) in {sys.executable} ({e})") from None
+    if not hasattr(UsdVol, "ParticleField3DGaussianSplat"):
+        raise ImportError(f"the pxr module in {sys.executable} is USD {'.'.join(map(str, Usd.GetVersion()))}, "
+                          "without UsdVol.ParticleField3DGaussianSplat: USD splats need usd-core >= 26.03")
+
+
 def write_usd(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), R_33: np.ndarray = np.eye(3),
               meters_per_unit: float = 1.0) -> None:
     """Write ``.usda`` / ``.usdc`` / ``.usd`` / ``.usdz`` atomically."""
+    require_pxr()
     from pxr import Usd, UsdUtils
 
     path = Path(path)
@@ -116,31 +132,55 @@ def write_usd(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), R_
 
 def read_usd(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
     """Splats (the first ParticleField3DGaussianSplat) and cameras, back in the engine world; a file USD cannot
-    read, or whose splat attributes do not fit together, is an ``AssetError`` naming it."""
+    read, or whose splat attributes do not fit together, is an ``AssetError`` naming it. USD reads it in a child
+    process (:mod:`export.usd_process`): a damaged file can crash usd-core or make it fill gigabytes."""
+    path = Path(path)
+    if not path.is_file():
+        raise AssetError(path, "not a readable USD file")
+    return usd_process.read_in_child(path)
+
+
+def read_usd_here(path: Path, cap: int | None = None) -> tuple[SplatSet, list[CameraRecord]]:
+    """``read_usd`` in this process, which a damaged file can crash; ``cap``: the memory ceiling (bytes) it runs
+    under, if any, for the error's advice."""
     from pxr import Tf, Usd
 
-    path = Path(path)
     try:
-        stage = Usd.Stage.Open(str(path)) if path.exists() else None
+        stage = Usd.Stage.Open(str(path))
         if stage is None:
             raise AssetError(path, "not a readable USD file")
         return _read_stage(path, stage)
     except AssetError:
         raise
-    except Tf.ErrorException as e:  # a crate file's arrays are read lazily: damage shows at the first read
-        raise AssetError(path, f"not a readable USD file ({_tf_message(e)})") from None
+    except (Tf.ErrorException, MemoryError) as e:  # a crate file's arrays are read lazily: damage shows then
+        raise AssetError(path, f"not a readable USD file ({_tf_message(e)}){_cap_note(cap, e)}") from None
     except (ValueError, TypeError) as e:  # arrays of the wrong length or type for their attribute
         raise AssetError(path, f"malformed splat or camera data ({e})") from None
 
 
+def _cap_note(cap: int | None, e: Exception) -> str:
+    """What to do if a sound file needs more than the ceiling ``memory_cap`` put on USD's read: said where the
+    read ran under one and failed as an allocation over it does (USD reports a C++ exception while unpacking)."""
+    try:
+        allocation = isinstance(e, MemoryError) or "exception thrown" in str(e)
+    except UnicodeDecodeError:
+        allocation = False
+    if cap is None or not allocation:
+        return ""
+    return f"; it was read with at most {cap / GiB:.1f} GiB more memory: set {LIMIT_ENV} to allow more or 0 for no limit"
+
+
 def _tf_message(e: Exception) -> str:
-    """The last line of a USD error, at most 200 characters. USD's message can quote the damaged file's bytes,
-    which are not always UTF-8: then only that much is said."""
+    """USD's own words for its error, at most 200 characters: the quoted message of the last line that says more
+    than "Failed to open layer". USD's message can quote the damaged file's bytes, which are not always UTF-8:
+    then only that much is said."""
     try:
         lines = [line.strip() for line in str(e).splitlines() if line.strip()]
     except UnicodeDecodeError:
         return "USD's message about it is not valid UTF-8"
-    return lines[-1][:200] if lines else type(e).__name__
+    said = [line.split(" : '", 1)[1].rstrip("'") if " : '" in line else line for line in lines]
+    useful = [m for m in said if not m.startswith("Failed to open layer")] or said
+    return useful[-1][:200] if useful else type(e).__name__
 
 
 def _read_stage(path: Path, stage) -> tuple[SplatSet, list[CameraRecord]]:

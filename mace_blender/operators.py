@@ -136,7 +136,7 @@ class MACE_OT_import_splats(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         try:
             s, cams = io.read_splats(self.filepath)
-        except ValueError as e:  # AssetError
+        except (ValueError, ImportError) as e:  # AssetError, or no usable pxr for a USD file
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         obj = splats_bpy.import_splats(s, bpy.path.display_name_from_filepath(self.filepath))
@@ -175,7 +175,7 @@ class MACE_OT_export(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         try:
             up = io.write_splats(self.filepath, s, scene_cameras(), up="auto")
-        except ValueError as e:
+        except (ValueError, ImportError) as e:  # AssetError, or no usable pxr for a USD file
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         self.report({"INFO"}, f"wrote {self.filepath} ({len(s)} Gaussians, up {up})")

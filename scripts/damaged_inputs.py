@@ -1,8 +1,8 @@
 """Seeded damage to every file the project reads, counting what each reader raises.
 
-    python scripts/damaged_inputs.py [--trials N] [--skip-usdc-flips]
+    python scripts/damaged_inputs.py [--trials N]
 
-For each splat format (written by ``export``), for ``poses.json``, for a ``.mace`` map and for the dataset layouts built from a
+For each splat format (written by ``export``), for ``poses.json``, for a ``.mace`` map, for PNG and JPEG images and for the dataset layouts built from a
 small capture (COLMAP text and binary, ``transforms.json``), N copies are cut short or have bytes (or JSON
 values) overwritten, and each is read. A reader should return or raise its own error (``AssetError``,
 ``DatasetError``); any other exception is a defect, counted by type and listed with its last frame. The
@@ -32,21 +32,12 @@ from export.cameras import CameraRecord, read_poses_json  # noqa: E402
 from export.errors import AssetError  # noqa: E402
 from export.io import read_splats, write_splats  # noqa: E402
 from export.splats import SplatSet  # noqa: E402
+from export.usd_process import CRASHED  # noqa: E402
 from mace_engine.errors import MaceError  # noqa: E402
+from tests.damage import damaged_bytes  # noqa: E402  (the suite's recipe, one copy)
 
 SPLAT_SUFFIXES = (".ply", ".glb", ".gltf", ".usda", ".usdc", ".usdz", ".splat")
 ODD_VALUES = [None, "x", -1, 0, 1e300, [], {}, [1, 2], True, 10 ** 30, float("nan"), "../../etc/passwd"]
-
-
-def damaged_bytes(data: bytes, trial: int, cut_only: bool = False) -> bytes:
-    """Trial ``trial``'s damage: every third a cut, else 1-19 bytes overwritten anywhere or in the first 400."""
-    r, b = random.Random(trial), bytearray(data)
-    if trial % 3 == 0 or cut_only:
-        return bytes(b[:r.randrange(1, len(b))])
-    span = len(b) if trial % 3 == 1 else min(len(b), 400)
-    for _ in range(r.randrange(1, 20)):
-        b[r.randrange(span)] = r.randrange(256)
-    return bytes(b)
 
 
 class Tally:
@@ -54,13 +45,15 @@ class Tally:
         self.defects = collections.Counter()
         self.where: dict = {}
         self.slow: list[str] = []
+        self.crashes: list[str] = []  # readers (USD) that crashed in their child process: contained, not defects
 
-    def run(self, label: str, read, expected) -> None:
+    def run(self, label: str, read, expected, trial: int | None = None) -> None:
         t0 = time.perf_counter()
         try:
             read()
-        except expected:
-            pass
+        except expected as e:
+            if CRASHED in str(e):
+                self.crashes.append(f"{label} trial {trial}: {str(e).split(': ', 1)[1]}")
         except Exception as e:  # what this script is for: anything a reader should not raise
             key = (label, type(e).__name__)
             self.defects[key] += 1
@@ -69,7 +62,7 @@ class Tally:
             self.slow.append(f"{label}: {time.perf_counter() - t0:.1f} s")
 
 
-def splat_files(work: Path, trials: int, tally: Tally, skip_usdc_flips: bool) -> None:
+def splat_files(work: Path, trials: int, tally: Tally) -> None:
     rng = np.random.default_rng(0)
     n = 40
     q = rng.normal(size=(n, 4))
@@ -81,8 +74,8 @@ def splat_files(work: Path, trials: int, tally: Tally, skip_usdc_flips: bool) ->
         write_splats(good, s, [] if suffix == ".splat" else [cam])
         data = good.read_bytes()
         for t in range(trials):
-            bad.write_bytes(damaged_bytes(data, t, cut_only=skip_usdc_flips and suffix == ".usdc"))
-            tally.run(suffix, lambda: read_splats(bad), AssetError)
+            bad.write_bytes(damaged_bytes(data, t))
+            tally.run(suffix, lambda: read_splats(bad), AssetError, t)
 
 
 def camera_files(work: Path, trials: int, tally: Tally) -> None:
@@ -132,6 +125,23 @@ def map_files(work: Path, trials: int, tally: Tally) -> None:
     print(f".mace: {intact} of {trials} damaged maps loaded, their content intact; the rest refused")
 
 
+def image_files(work: Path, trials: int, tally: Tally) -> None:
+    """A small PNG and JPEG (PIL-written), damaged, through the engine's header and pixel readers."""
+    from PIL import Image
+
+    from mace_engine.data.images import image_size, read_rgb
+    from mace_engine.errors import DatasetError
+
+    rgb = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    for suffix in (".png", ".jpg"):
+        good, bad = work / f"good{suffix}", work / f"bad{suffix}"
+        Image.fromarray(rgb).save(good)
+        data = good.read_bytes()
+        for t in range(trials):
+            bad.write_bytes(damaged_bytes(data, t))
+            tally.run(suffix, lambda: (image_size(bad), read_rgb(bad)), DatasetError, t)
+
+
 def dataset_files(work: Path, trials: int, tally: Tally) -> None:
     from mace_engine.data import load_capture
     from mace_engine.data.options import ReadOptions
@@ -178,8 +188,6 @@ def dataset_files(work: Path, trials: int, tally: Tally) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=60, help="damaged copies per file kind (default 60)")
-    ap.add_argument("--skip-usdc-flips", action="store_true",
-                    help="only cut .usdc files short (overwritten bytes can make usd-core take 10-16 GB)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("export").setLevel(logging.ERROR)
@@ -187,9 +195,10 @@ def main() -> int:
     tally = Tally()
     work = Path(tempfile.mkdtemp(prefix="damaged_"))
     try:
-        splat_files(work, args.trials, tally, args.skip_usdc_flips)
+        splat_files(work, args.trials, tally)
         camera_files(work, args.trials, tally)
         map_files(work, args.trials, tally)
+        image_files(work, args.trials, tally)
         dataset_files(work, args.trials, tally)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -198,6 +207,8 @@ def main() -> int:
         print(f"DEFECT {label}: {count} x {kind} at {tally.where[(label, kind)]}")
     for line in tally.slow:
         print(f"slow   {line}")
+    for line in tally.crashes:
+        print(f"contained crash {line}")
     print(f"{sum(tally.defects.values())} defects")
     return 1 if tally.defects else 0
 

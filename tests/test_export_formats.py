@@ -15,12 +15,13 @@ import pytest
 
 from export import sh
 from export.cameras import CameraRecord
-from export.conventions import CV_TO_GL_44, y_up_rotation
+from export.conventions import y_up_rotation
 from export.errors import AssetError
 from export.gltf import gltf_json
 from export.io import read_splats, write_splats
 from export.splats import SplatSet
 from export.usd import validate_usd
+from tests.damage import damaged_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 VALIDATOR = REPO / ".tools" / "node_modules" / "gltf-validator"
@@ -233,31 +234,120 @@ def test_corrupt_files_give_clear_errors(tmp_path):
 
 @pytest.mark.parametrize("suffix", [".ply", ".glb", ".gltf", ".usda", ".usdc", ".usdz", ".splat"])
 def test_damaged_files_give_asset_errors_only(tmp_path, suffix):
-    """A file cut short or with bytes overwritten (120 seeded damages each) reads back or fails with an
-    AssetError naming it, never another exception. Before this test a PLY ``element`` line without its count
-    raised IndexError, a USDA file whose damaged bytes USD quotes raised UnicodeDecodeError from USD's own
-    message, and a USDC file whose damaged array USD reads only on first use escaped as pxr's ErrorException.
-    A .usdc is only cut short here: usd-core itself, given overwritten bytes in a crate file's values or
-    sections, can take 10-16 GB and 10-30 s before it reports the error (3 of 120 damaged 6 KB files, session
-    46), which no check of ours before ``Usd.Stage.Open`` can bound."""
-    import random
-
+    """A file cut short or with bytes overwritten (120 seeded damages each; 30 for USD, whose every read starts
+    a child process) reads back or fails with an AssetError naming it, never another exception. Before this
+    test a PLY ``element`` line without its count raised IndexError, a USDA file whose damaged bytes USD quotes
+    raised UnicodeDecodeError from USD's own message, and a USDC file whose damaged array USD reads only on
+    first use escaped as pxr's ErrorException."""
     good = tmp_path / f"good{suffix}"
     write_splats(good, random_splats(40, degree=1), [] if suffix == ".splat" else [a_camera()])
     data, bad = good.read_bytes(), tmp_path / f"bad{suffix}"
-    for trial in range(120):
-        r, b = random.Random(trial), bytearray(data)
-        if trial % 3 == 0 or suffix == ".usdc":
-            b = b[:r.randrange(1, len(b))]
-        else:  # anywhere, or within the header, where parsers decide what follows
-            span = len(b) if trial % 3 == 1 else min(len(b), 400)
-            for _ in range(r.randrange(1, 20)):
-                b[r.randrange(span)] = r.randrange(256)
-        bad.write_bytes(bytes(b))
+    for trial in range(30 if suffix.startswith(".usd") else 120):
+        bad.write_bytes(damaged_bytes(data, trial))
         try:
             read_splats(bad)
         except AssetError as e:
             assert str(bad) in str(e)
+
+
+def test_usd_damage_that_crashes_or_floods_usd_core(tmp_path):
+    """Two seeded damages of a 6 KB .usdc that usd-core 26.11 itself cannot take: trial 185 makes it crash
+    (SIGSEGV), trial 119 makes it fill 16 GB over 30 s before it reports the file corrupt. Read in a child
+    process under a memory ceiling (export.usd_process, export.memory_cap), both are AssetErrors within a second;
+    the second says the ceiling was there. Should a later usd-core read trial 185, pick another crashing trial
+    (scripts/damaged_inputs.py counts them) rather than drop the check."""
+    good = tmp_path / "good.usdc"
+    write_splats(good, random_splats(40, degree=1), [a_camera()])
+    crash, flood = tmp_path / "crash.usdc", tmp_path / "flood.usdc"
+    crash.write_bytes(damaged_bytes(good.read_bytes(), 185))
+    flood.write_bytes(damaged_bytes(good.read_bytes(), 119))
+    with pytest.raises(AssetError, match=r"crash.usdc: USD crashed reading it \(SIGSEGV\)"):
+        read_splats(crash)
+    with pytest.raises(AssetError, match=r"flood.usdc: not a readable USD file \(Corrupt asset .*exception thrown "
+                                         r"unpacking a value.*at most 2.0 GiB more memory: set MACE_READ_LIMIT_GB"):
+        read_splats(flood)
+
+
+def test_usd_crash_leaves_no_core_file(tmp_path, monkeypatch):
+    """Where core files are allowed and written to the working directory (core_pattern a plain name), the
+    child's crash on a damaged file still writes none into the user's folder."""
+    resource = pytest.importorskip("resource")
+    pattern = Path("/proc/sys/kernel/core_pattern")
+    if not pattern.exists() or any(c in pattern.read_text() for c in "|/"):
+        pytest.skip("this kernel does not write core files into the working directory")
+    soft, hard = resource.getrlimit(resource.RLIMIT_CORE)
+    if hard == 0:
+        pytest.skip("core files are off for this process (hard RLIMIT_CORE 0)")
+    good = tmp_path / "good.usdc"
+    write_splats(good, random_splats(40, degree=1), [a_camera()])
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "crash.usdc").write_bytes(damaged_bytes(good.read_bytes(), 185))
+    monkeypatch.chdir(work)
+    resource.setrlimit(resource.RLIMIT_CORE, (hard, hard))
+    try:
+        with pytest.raises(AssetError, match="USD crashed reading it"):
+            read_splats(Path("crash.usdc"))
+    finally:
+        resource.setrlimit(resource.RLIMIT_CORE, (soft, hard))
+    assert sorted(p.name for p in work.iterdir()) == ["crash.usdc"]
+
+def test_memory_cap_holds_only_inside_its_block():
+    from export.memory_cap import GiB, address_space_cap
+
+    with address_space_cap(GiB) as cap:
+        assert cap == GiB
+        with pytest.raises(MemoryError):
+            np.empty(4 * GiB, dtype=np.uint8)  # address space alone: no page is touched
+    np.empty(4 * GiB, dtype=np.uint8)
+    with address_space_cap(None) as cap:
+        assert cap is None
+
+
+def test_memory_cap_setting(tmp_path, monkeypatch):
+    from export.memory_cap import GiB, LIMIT_ENV, headroom_bytes
+
+    f = tmp_path / "a.usdc"
+    f.write_bytes(b"x" * 1000)
+    assert headroom_bytes(f) == 2 * GiB  # at least 2 GiB; 64 x the file's size for large ones
+    monkeypatch.setenv(LIMIT_ENV, "0.5")
+    assert headroom_bytes(f) == GiB // 2
+    monkeypatch.setenv(LIMIT_ENV, "0")
+    assert headroom_bytes(f) is None
+    monkeypatch.setenv(LIMIT_ENV, "lots")
+    with pytest.raises(AssetError, match="a.usdc: MACE_READ_LIMIT_GB='lots' is not a number of GiB"):
+        headroom_bytes(f)
+
+
+def test_usd_read_in_a_child_keeps_warnings_and_the_path_given(tmp_path, caplog, monkeypatch):
+    """The child's warnings are said again here, of the path as the caller gave it, not the child's absolute one."""
+    from pxr import Gf, Usd, UsdVol
+
+    monkeypatch.chdir(tmp_path)
+    write_splats(Path("q.usda"), random_splats(20), [a_camera()])
+    stage = Usd.Stage.Open("q.usda")  # orientations twice unit length, as another tool might write them
+    splats = UsdVol.ParticleField3DGaussianSplat(next(p for p in stage.Traverse() if p.GetName() == "Splats"))
+    q = splats.GetOrientationsAttr()
+    q.Set([Gf.Quatf(2 * v.GetReal(), 2 * v.GetImaginary()) for v in q.Get()])
+    stage.GetRootLayer().Save()
+    with caplog.at_level(logging.WARNING):
+        back, cams = read_splats(Path("q.usda"))
+    assert "q.usda: 20 rotations were not unit quaternions; normalised" in caplog.text
+    assert str(tmp_path) not in caplog.text
+    np.testing.assert_allclose(np.linalg.norm(back.rotations_N4, axis=1), 1, atol=1e-6)
+    assert len(cams) == 1 and cams[0].name == a_camera().name
+
+
+@pytest.mark.parametrize("count", [41, 4_000_000_000])
+def test_ply_vertex_count_past_the_end_of_the_file(tmp_path, count):
+    """A vertex count the file's bytes cannot hold is an error before anything is allocated: 4e9 vertices made
+    numpy try 253 GiB (MemoryError), and counts that fit in memory allocated it all to find the file short."""
+    good = tmp_path / "good.ply"
+    write_splats(good, random_splats(40))
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(good.read_bytes().replace(b"element vertex 40", f"element vertex {count}".encode()))
+    with pytest.raises(AssetError, match=f"bad.ply: PLY is truncated: the header says {count} vertices of 68 bytes"):
+        read_splats(bad)
 
 
 @pytest.mark.parametrize("header, problem", [
@@ -315,3 +405,38 @@ def test_cli_converts_with_cameras(tmp_path):
     info = json.loads(mace("info", str(tmp_path / "b.glb"), "--json"))
     assert info["count"] == 500 and info["sh_degree"] == 0 and info["cameras"] == 1 and info["up"] == "+z"
     np.testing.assert_allclose(info["bounds_min"], s.positions_N3.min(axis=0), rtol=1e-6)
+
+
+def test_usd_without_a_usable_pxr_says_what_to_install(tmp_path):
+    """A Python without pxr (a ``pxr`` package that fails to import stands first on its path): writing and
+    reading a USD file raise ImportError naming usd-core, the read's from its child process."""
+    good = tmp_path / "good.usda"
+    write_splats(good, random_splats(10), [a_camera()])
+    (tmp_path / "nopxr" / "pxr").mkdir(parents=True)
+    (tmp_path / "nopxr" / "pxr" / "__init__.py").write_text("raise ImportError('hidden by the test')\n")
+    code = ("import sys\n"
+            "from export.io import read_splats, write_splats\n"
+            "for call in (lambda: read_splats(sys.argv[1]), lambda: write_splats(sys.argv[2], read_splats(sys.argv[3])[0])):\n"
+            "    try:\n        call()\n    except ImportError as e:\n        print(type(e).__name__, e)\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "nopxr")}
+    ply = tmp_path / "good.ply"
+    write_splats(ply, random_splats(10))
+    r = subprocess.run([sys.executable, "-c", code, str(good), str(tmp_path / "out.usdc"), str(ply)], cwd=REPO,
+                       env=env, capture_output=True, text=True, timeout=120)
+    lines = r.stdout.splitlines()
+    assert len(lines) == 2, r.stdout + r.stderr
+    for line in lines:
+        assert line.startswith("ImportError USD files need usd-core's pxr module (>= 26.03)") and "hidden by the test" in line
+    assert not (tmp_path / "out.usdc").exists()
+
+
+def test_usd_read_falls_back_to_this_process_where_no_child_starts(tmp_path, monkeypatch, caplog):
+    """An embedding whose sys.executable cannot be started (but whose own pxr works) still reads USD, here, and
+    says that a damaged file could now crash it."""
+    path = tmp_path / "a.usdc"
+    write_splats(path, random_splats(10), [a_camera()])
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "no-such-python"))
+    with caplog.at_level(logging.WARNING):
+        s, cams = read_splats(path)
+    assert len(s) == 10 and len(cams) == 1
+    assert "a.usdc: read in this process, not a child, which a damaged file can crash" in caplog.text

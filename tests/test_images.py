@@ -4,7 +4,8 @@ import pytest
 from PIL import Image
 
 from mace_engine.data import Frame
-from mace_engine.data.images import load_frame_image, read_rgb, scale_intrinsics, working_size
+from mace_engine.data.images import image_size, load_frame_image, read_rgb, scale_intrinsics, working_size
+from mace_engine.errors import DatasetError
 
 
 @pytest.mark.parametrize("mode", ["L", "RGBA", "I;16", "RGB"])
@@ -90,3 +91,20 @@ def test_exif_focal_plane_unit_of_another_type_is_ignored(tmp_path):
     _jpeg_with_exif(path, (400, 300), {0x920A: 4.2, 0xA20E: 1000.0, 0xA210: "cm", 0xA405: 26})
     f, source = exif_focal_px(path)
     assert source == "FocalLengthIn35mmFilm" and abs(f - 26 * 500 / np.hypot(36, 24)) < 1e-9
+
+
+def test_an_image_header_claiming_400_megapixels_is_a_dataset_error(tmp_path):
+    """A PNG whose header says 20000 x 20000 (damage, or a photo no engine step needs at that size): PIL's
+    decompression-bomb guard raised its own DecompressionBombError through image_size and read_rgb."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    path = tmp_path / "huge.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 20000, 20000, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 10)) + chunk(b"IEND", b""))
+    for read in (image_size, read_rgb):
+        with pytest.raises(DatasetError, match="huge.png: the header claims an image too large to decode"):
+            read(path)

@@ -24,8 +24,17 @@ def image_size(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as im:
             return im.size
+    except Image.DecompressionBombError as e:
+        raise _too_large(path, e) from None
     except (UnidentifiedImageError, OSError) as e:
         raise DatasetError(path, f"not a readable image ({e})") from None
+
+
+def _too_large(path: Path, e: Exception) -> DatasetError:
+    """PIL refuses to decode more than 2 x Image.MAX_IMAGE_PIXELS (179 MP): a header claiming so much is more
+    often damage than a photo, and the engine works at a few hundred pixels a side anyway."""
+    return DatasetError(path, f"the header claims an image too large to decode ({e}); if it is a real photo, "
+                              f"downscale it (the engine works at a short side of {DEFAULT_SHORT_SIDE} px)")
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -37,6 +46,8 @@ def read_rgb(path: Path) -> np.ndarray:
             im.load()  # raises on truncated files (PIL refuses partial decodes by default)
             arr = np.array(im)  # a writable copy (torch.from_numpy warns on read-only arrays)
             mode = im.mode
+    except Image.DecompressionBombError as e:
+        raise _too_large(path, e) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise DatasetError(path, f"unreadable or truncated image ({e})") from None
     return _to_rgb8(arr, mode, path)
