@@ -161,23 +161,28 @@ def read_usd_here(path: Path, cap: int | None = None) -> tuple[SplatSet, list[Ca
 def _cap_note(cap: int | None, e: Exception) -> str:
     """What to do if a sound file needs more than the ceiling ``memory_cap`` put on USD's read: said where the
     read ran under one and failed as an allocation over it does (USD reports a C++ exception while unpacking)."""
-    try:
-        allocation = isinstance(e, MemoryError) or "exception thrown" in str(e)
-    except UnicodeDecodeError:
-        allocation = False
+    allocation = isinstance(e, MemoryError) or "exception thrown" in (_text(e) or "")
     if cap is None or not allocation:
         return ""
     return f"; it was read with at most {cap / GiB:.1f} GiB more memory: set {LIMIT_ENV} to allow more or 0 for no limit"
+
+
+def _text(e: Exception) -> str | None:
+    """``str(e)``, or None where USD's message quotes a damaged file's bytes that are not UTF-8."""
+    try:
+        return str(e)
+    except UnicodeDecodeError:
+        return None
 
 
 def _tf_message(e: Exception) -> str:
     """USD's own words for its error, at most 200 characters: the quoted message of the last line that says more
     than "Failed to open layer". USD's message can quote the damaged file's bytes, which are not always UTF-8:
     then only that much is said."""
-    try:
-        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
-    except UnicodeDecodeError:
+    text = _text(e)
+    if text is None:
         return "USD's message about it is not valid UTF-8"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
     said = [line.split(" : '", 1)[1].rstrip("'") if " : '" in line else line for line in lines]
     useful = [m for m in said if not m.startswith("Failed to open layer")] or said
     return useful[-1][:200] if useful else type(e).__name__

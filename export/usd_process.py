@@ -11,6 +11,7 @@ Blender binary; where it cannot be started the read falls back to this process, 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -28,7 +29,7 @@ from .splats import SplatSet
 
 log = logging.getLogger(__name__)
 
-ARRAYS = ("positions_N3", "rotations_N4", "scales_N3", "opacities_N", "sh_NK3")
+ARRAYS = tuple(f.name for f in dataclasses.fields(SplatSet) if f.name != "meta")  # in the constructor's order
 EXIT_ASSET_ERROR, EXIT_NO_USD = 3, 4
 SECONDS_BASE, SECONDS_PER_MB = 120.0, 1.0  # a sound 250 MB file reads in about 3.5 s
 CRASHED = "USD crashed reading it"  # how a crash of the child begins its error (scripts/damaged_inputs.py counts them)

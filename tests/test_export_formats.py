@@ -250,17 +250,22 @@ def test_damaged_files_give_asset_errors_only(tmp_path, suffix):
             assert str(bad) in str(e)
 
 
+def damaged_usdc(path: Path, trial: int) -> Path:
+    """``path``: seeded damage ``trial`` of the suite's 6 KB .usdc (40 splats of SH degree 1 and a camera)."""
+    good = path.with_name(f"good-{path.name}")
+    write_splats(good, random_splats(40, degree=1), [a_camera()])
+    path.write_bytes(damaged_bytes(good.read_bytes(), trial))
+    good.unlink()
+    return path
+
+
 def test_usd_damage_that_crashes_or_floods_usd_core(tmp_path):
     """Two seeded damages of a 6 KB .usdc that usd-core 26.11 itself cannot take: trial 185 makes it crash
     (SIGSEGV), trial 119 makes it fill 16 GB over 30 s before it reports the file corrupt. Read in a child
     process under a memory ceiling (export.usd_process, export.memory_cap), both are AssetErrors within a second;
     the second says the ceiling was there. Should a later usd-core read trial 185, pick another crashing trial
     (scripts/damaged_inputs.py counts them) rather than drop the check."""
-    good = tmp_path / "good.usdc"
-    write_splats(good, random_splats(40, degree=1), [a_camera()])
-    crash, flood = tmp_path / "crash.usdc", tmp_path / "flood.usdc"
-    crash.write_bytes(damaged_bytes(good.read_bytes(), 185))
-    flood.write_bytes(damaged_bytes(good.read_bytes(), 119))
+    crash, flood = damaged_usdc(tmp_path / "crash.usdc", 185), damaged_usdc(tmp_path / "flood.usdc", 119)
     with pytest.raises(AssetError, match=r"crash.usdc: USD crashed reading it \(SIGSEGV\)"):
         read_splats(crash)
     with pytest.raises(AssetError, match=r"flood.usdc: not a readable USD file \(Corrupt asset .*exception thrown "
@@ -278,11 +283,9 @@ def test_usd_crash_leaves_no_core_file(tmp_path, monkeypatch):
     soft, hard = resource.getrlimit(resource.RLIMIT_CORE)
     if hard == 0:
         pytest.skip("core files are off for this process (hard RLIMIT_CORE 0)")
-    good = tmp_path / "good.usdc"
-    write_splats(good, random_splats(40, degree=1), [a_camera()])
     work = tmp_path / "work"
     work.mkdir()
-    (work / "crash.usdc").write_bytes(damaged_bytes(good.read_bytes(), 185))
+    damaged_usdc(work / "crash.usdc", 185)
     monkeypatch.chdir(work)
     resource.setrlimit(resource.RLIMIT_CORE, (hard, hard))
     try:
@@ -291,6 +294,7 @@ def test_usd_crash_leaves_no_core_file(tmp_path, monkeypatch):
     finally:
         resource.setrlimit(resource.RLIMIT_CORE, (soft, hard))
     assert sorted(p.name for p in work.iterdir()) == ["crash.usdc"]
+
 
 def test_memory_cap_holds_only_inside_its_block():
     from export.memory_cap import GiB, address_space_cap
