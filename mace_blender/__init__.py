@@ -25,6 +25,9 @@ def register():
 def unregister():
     import bpy
 
+    from .operators import stop_map_info
+
+    stop_map_info()  # no timer or engine process of a disabled add-on left running
     del bpy.types.Scene.mace
     for cls in reversed(_classes()):
         bpy.utils.unregister_class(cls)

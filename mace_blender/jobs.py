@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -60,11 +61,49 @@ def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict
     return recs, images
 
 
+def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:
+    """``mace info MAP --json`` in the background (``--cameras``: with the map's mapping cameras)."""
+    return EngineJob(python, ["info", map_path, "--json", *(["--cameras"] if cameras else [])])
+
+
+def map_info(job: EngineJob, state: str) -> dict:
+    """The map summary a finished ``start_map_info`` job printed; RuntimeError with the engine's reason."""
+    if state != "done":
+        raise RuntimeError(job.error() if state == "failed" else f"reading the map {state}")
+    info = next((e for e in job.events if "experts" in e), None)
+    if info is None:
+        raise RuntimeError("the engine printed no map summary")
+    return info
+
+
 def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> list["cams_mod.CameraRecord"]:
     """The map's mapping cameras (``mace info MAP --json --cameras``)."""
-    job = EngineJob(python, ["info", map_path, "--json", "--cameras"])
-    state = job.wait(timeout)
-    if state != "done":
-        raise RuntimeError(job.error())
-    info = next(e for e in job.events if "mapping_cameras_list" in e)
+    job = start_map_info(python, map_path, cameras=True)
+    try:
+        state = job.wait(timeout)
+    except subprocess.TimeoutExpired:
+        job.cancel()
+        raise RuntimeError(f"the engine did not read {map_path} within {timeout:.0f} s") from None
+    info = map_info(job, state)
     return [cams_mod.camera_from_dict({**c, "status": "mapping", "inliers": 0}, map_path) for c in info["mapping_cameras_list"]]
+
+
+def summary_lines(info: dict) -> list[str]:
+    """The panel's few lines on a map (``mace info --json``): experts and gate, the mapping cameras' extent
+    (x, y, z of the map's world frame, in the capture's unit), working resolution and encoder, landmarks."""
+    n = info["experts"]
+    x, y, z = info["camera_extent"]
+    unit = info.get("unit")
+    unit = "units" if unit in (None, "unknown") else unit  # COLMAP and instant-ngp captures have no metric scale
+    lines = [f"{n} expert{'s' if n != 1 else ''}" + (" + gate" if info.get("gate") else "") + f", {info['file_mb']:.1f} MB",
+             f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} {unit}",
+             f"short side {info['short_side']} px, encoder {_encoder_name(info['encoder']['spec'])}"]
+    if info.get("landmarks"):
+        lines.append(f"{info['landmarks']:,} landmarks for refinement")
+    return lines
+
+
+def _encoder_name(spec: str) -> str:
+    """``xfeat``, or ``ace (ace_encoder_pretrained.pt)`` for ``ace:/a/long/path/...``: a sidebar line is short."""
+    kind, _, path = spec.partition(":")
+    return f"{kind} ({Path(path).name})" if path else kind

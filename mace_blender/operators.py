@@ -13,10 +13,71 @@ from .assets import io
 from .preferences import ADDON_ID
 
 _RUNNING: dict = {}  # the one background job: {"job", "out", "timer"}
+_MAP_INFO: dict = {}  # the one background `mace info` for the Map field: {"job", "scene"}
+MAP_INFO_POLL_S = 0.2
 
 
 def _python(context) -> str:
     return bpy.path.abspath(context.preferences.addons[ADDON_ID].preferences.engine_python)
+
+
+def _map_path_changed(props, context) -> None:
+    """A new map was picked: its summary is read by the engine in the background (``mace info --json``
+    loads torch, a few seconds), so the panel says "reading" and stays responsive."""
+    stop_map_info()
+    path = bpy.path.abspath(props.map_path)
+    props.map_summary, props.map_summary_error = "", False
+    if not path:
+        return
+    if not os.path.isfile(path):
+        props.map_summary, props.map_summary_error = f"no file at {path}", True
+        return
+    python = _python(context)
+    if not python:
+        props.map_summary, props.map_summary_error = "engine Python is not set (add-on preferences)", True
+        return
+    try:
+        job = jobs.start_map_info(python, path)
+    except OSError as e:
+        props.map_summary, props.map_summary_error = f"engine not started: {e}", True
+        return
+    _MAP_INFO.update(job=job, scene=props.id_data.name)
+    props.map_summary = "reading the map..."
+    if not bpy.app.timers.is_registered(poll_map_info):
+        bpy.app.timers.register(poll_map_info, first_interval=MAP_INFO_POLL_S)
+
+
+def poll_map_info() -> float | None:
+    """The timer behind the Map summary: once ``mace info`` is done, its lines go into the scene's
+    properties (or the engine's error); returns the next interval, or None when there is nothing to wait for."""
+    job = _MAP_INFO.get("job")
+    if job is None:
+        return None
+    state = job.poll()
+    if state == "running":
+        return MAP_INFO_POLL_S
+    scene = bpy.data.scenes.get(_MAP_INFO["scene"])
+    _MAP_INFO.clear()
+    if scene is not None:
+        props = scene.mace
+        try:
+            props.map_summary, props.map_summary_error = "\n".join(jobs.summary_lines(jobs.map_info(job, state))), False
+        except (RuntimeError, KeyError) as e:  # KeyError: an older engine's summary lacks a field
+            props.map_summary, props.map_summary_error = f"map not read: {e}", True
+    for window in getattr(bpy.context.window_manager, "windows", []):  # the panel shows the new lines now
+        for area in (window.screen.areas if window.screen else []):
+            area.tag_redraw()
+    return None
+
+
+def stop_map_info() -> None:
+    """Cancel a running ``mace info`` (a new map was picked, or the add-on is disabled)."""
+    job = _MAP_INFO.pop("job", None)
+    _MAP_INFO.clear()
+    if job is not None:
+        job.cancel()
+    if bpy.app.timers.is_registered(poll_map_info):
+        bpy.app.timers.unregister(poll_map_info)
 
 
 class MACE_OT_show_mapping_cameras(bpy.types.Operator):
@@ -183,7 +244,10 @@ class MACE_OT_export(bpy.types.Operator, ExportHelper):
 
 
 class MACE_SceneProps(bpy.types.PropertyGroup):
-    map_path: bpy.props.StringProperty(name="Map", subtype="FILE_PATH", description=".mace map file")
+    map_path: bpy.props.StringProperty(name="Map", subtype="FILE_PATH", description=".mace map file",
+                                       update=_map_path_changed)
+    map_summary: bpy.props.StringProperty(default="", description="the map's summary, one line per row")
+    map_summary_error: bpy.props.BoolProperty(default=False)
     focal: bpy.props.FloatProperty(name="Focal (px)", default=0.0, min=0.0,
                                    description="focal length of the photos in pixels (0: the K file, or each photo's EXIF)")
     intrinsics_path: bpy.props.StringProperty(name="K file", subtype="FILE_PATH",

@@ -14,6 +14,8 @@ class MACE_PT_localize_splat(bpy.types.Panel):
         col = self.layout.column()
         col.label(text="Map")
         col.prop(props, "map_path", text="")
+        for i, line in enumerate(props.map_summary.splitlines()):
+            col.label(text=line, icon=("ERROR" if props.map_summary_error else "INFO") if i == 0 else "BLANK1")
         col.operator("mace.show_mapping_cameras", icon="OUTLINER_OB_CAMERA")
         col.separator()
         col.label(text="Query photos")

@@ -98,8 +98,31 @@ out["cancel_left_output"] = Path(poses).exists()
 jobs.discard_output(poses)
 out["collections_unchanged"] = len(bpy.data.collections) == n_coll
 
+# the Map field's summary: picking a map starts `mace info` in the background; the timer's function fills it in
+ops = importlib.import_module(base + ".mace_blender.operators")
+
+
+def summary_after_timer(path: str) -> tuple[str, list[str], bool, bool]:
+    """(what the panel says at once, its lines once the timer is done, error flag, the timer stopped)."""
+    scene.mace.map_path = path
+    at_once = scene.mace.map_summary
+    deadline = time.time() + 120
+    while ops.poll_map_info() is not None and time.time() < deadline:  # as Blender's timer would call it
+        time.sleep(ops.MAP_INFO_POLL_S)
+    return at_once, scene.mace.map_summary.splitlines(), scene.mace.map_summary_error, ops.poll_map_info() is None
+
+
+out["summary_good"] = summary_after_timer(map_path)
+out["summary_missing"] = summary_after_timer(str(work / "no_such.mace"))
+(work / "bad.mace").write_bytes(b"not a map at all")
+out["summary_bad"] = summary_after_timer(str(work / "bad.mace"))
+scene.mace.map_path = map_path  # picking another map while one is read stops the first engine process
+first = ops._MAP_INFO["job"]
+scene.mace.map_path = str(work / "bad.mace")
+out["summary_switch"] = [first.cancelled, first.proc.wait(10) != 0, ops._MAP_INFO["job"] is not first]
+
 # mapping cameras operator
-scene.mace.map_path = map_path
+out["summary_restored"] = summary_after_timer(map_path)[1]
 assert bpy.ops.mace.show_mapping_cameras() == {"FINISHED"}
 out["mapping_cameras"] = len(bpy.data.collections["MACE mapping cameras"].objects)
 

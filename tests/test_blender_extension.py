@@ -102,6 +102,24 @@ def test_addon_reads_the_photos_the_engine_reads(tmp_path):
     assert [Path(p).name for p in photos_in(tmp_path)] == ["a.tif", "b.WEBP", "c.jpeg"]
 
 
+def test_map_summary_lines_from_the_engines_json(tiny_map):
+    """The panel's lines come from `mace info --json`: the add-on's reading of the engine's summary."""
+    from mace_blender.jobs import summary_lines
+    from mace_engine.cli.info import map_summary
+
+    info = json.loads(json.dumps(map_summary(tiny_map)))  # what the engine prints
+    lines = summary_lines(info)
+    x, y, z = info["camera_extent"]
+    assert lines[0] == f"1 expert, {info['file_mb']:.1f} MB"
+    assert lines[1] == f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} m"
+    assert lines[2] == "short side 120 px, encoder xfeat"
+    assert len(lines) == 3 + bool(info["landmarks"])
+    many = summary_lines({**info, "experts": 4, "gate": True, "unit": "unknown", "landmarks": 119822,
+                          "encoder": {"spec": "ace:/weights/of/ace/ace_encoder_pretrained.pt", "channels": 512}})
+    assert many[0].startswith("4 experts + gate, ") and many[1].endswith(" units")
+    assert many[2].endswith("encoder ace (ace_encoder_pretrained.pt)") and many[3] == "119,822 landmarks for refinement"
+
+
 def _scene_inputs(work: Path, tiny_scene: Path) -> None:
     """known.ply, poses.json (one localized camera with an off-centre principal point, one rejected),
     point.json (a world point in front of the camera), photos/ (four tiny test frames)."""
@@ -163,6 +181,15 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert not res["cancel_left_output"] and res["collections_unchanged"]
     assert res["temp_output_removed"] and res["chosen_output_kept"]  # no mace-localize-* folder left in /tmp
     assert res["mapping_cameras"] > 0 and res["render_written"]
+    # the Map field's summary, read in the background: experts, extent, working resolution
+    at_once, lines, error, timer_done = res["summary_good"]
+    assert at_once == "reading the map..." and not error and timer_done
+    assert lines[0].startswith("1 expert, ") and lines[1].endswith(" m") and "short side 120 px" in lines[2], lines
+    assert res["summary_restored"] == lines
+    assert res["summary_missing"][:3] == [f"no file at {work / 'no_such.mace'}", [f"no file at {work / 'no_such.mace'}"], True]
+    at_once, lines, error, _ = res["summary_bad"]
+    assert error and len(lines) == 1 and lines[0].startswith("map not read: ") and "bad.mace" in lines[0], lines
+    assert res["summary_switch"] == [True, True, True]
     assert (work / "scene_workbench.png").stat().st_size > 1000
 
 

@@ -109,7 +109,8 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"refine   {s['landmarks']} landmarks" + (f" (keypoint refinement{_subpixel_text(s['config'])})\n"
                                                      if s["landmarks"] else " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
-          f"{s['unit']}; working short side {s['short_side']} px\n"
+          f"{s['unit'] if s['unit'] not in (None, 'unknown') else 'units (scale unknown)'}; "
+          f"working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}\n"
           f"content  " + (f"SHA-256 {s['digest_sha256']} (checked)" if s["digest_sha256"]
                           else "no digest (a map from before them: not checked)"))
