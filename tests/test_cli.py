@@ -50,6 +50,22 @@ def test_info_json_contract_fox_portrait():
 def test_info_text_tiny(tiny_scene):
     r = mace("info", str(tiny_scene))
     assert r.returncode == 0 and "format   ace" in r.stdout and "with depth" in r.stdout
+    assert "; up +z (recorded)" in r.stdout  # the generator's scene.json says so
+
+
+def test_info_text_fox_up_from_its_cameras():
+    """instant-ngp's world is z-up; the capture does not say so, its upright cameras do."""
+    r = mace("info", str(shared_path("fox")))
+    assert r.returncode == 0 and "units (scale unknown); up +z (from the cameras)" in r.stdout, r.stdout
+
+
+def test_a_closed_pipe_ends_quietly(tiny_scene):
+    """`mace info ... | head`: the reader leaving is no error worth a traceback."""
+    p = subprocess.Popen([sys.executable, "-m", "mace_engine", "info", str(tiny_scene), "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # gone before the first byte
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141 and "Traceback" not in err and not err.strip(), err
 
 
 @pytest.mark.parametrize("args", [("info", "/no/such/folder"), ("synth", "--preset", "huge")])

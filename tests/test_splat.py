@@ -105,8 +105,14 @@ def test_head_gradients_flow_and_training_lowers_the_loss(tiny_map, tiny_scene):
 
 
 def test_splat_cli_writes_everything(tiny_map, tiny_scene, tmp_path):
+    # The scene without the generator's scene.json, as a user's capture comes: no recorded up axis, so the
+    # splat files must carry the one its cameras imply (+z for this town), not an OpenCV-style -y guess.
+    capture = tmp_path / "capture"
+    capture.mkdir()
+    for split in ("train", "test"):
+        (capture / split).symlink_to(tiny_scene / split, target_is_directory=True)
     out = tmp_path / "splats"
-    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "splat", str(tiny_map), str(tiny_scene),
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "splat", str(tiny_map), str(capture),
                         "-o", str(out), "--minutes", "0.25", "--views", "6", "--eval-views", "2"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -115,6 +121,7 @@ def test_splat_cli_writes_everything(tiny_map, tiny_scene, tmp_path):
     assert m["input_view"]["psnr"] > 15 and 0 < m["heldout_view"]["ssim"] <= 1
     merged, _ = read_splats(out / "merged.ply")
     assert len(merged) == m["n_gaussians"] > 1000
+    assert merged.meta["up"] == "+z", merged.meta  # so a glTF / USD export of it stands upright
     assert len(list((out / "views").glob("*.ply"))) >= 1
     from PIL import Image
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import project_to_so3, rotation_error
+from export.conventions import estimate_up, project_to_so3, rotation_error
 from mace_engine.errors import DatasetError
 
 SPLITS = ("train", "test")
@@ -90,6 +90,12 @@ class Capture:
             if f.name == name:
                 return f
         raise KeyError(name)
+
+    def up_axis(self) -> str:
+        """The world axis that points up: the one the capture records, else the one its cameras imply
+        (held roughly upright: minus their mean OpenCV y axis). COLMAP worlds have no fixed up and
+        instant-ngp / nerfstudio ones are usually +z, so no single guess fits a capture that records none."""
+        return self.up or estimate_up(np.stack([f.c2w_44 for f in self.frames]))
 
     def camera_centers(self, split: str | None = None) -> np.ndarray:
         frames = self.frames if split is None else self.split(split)

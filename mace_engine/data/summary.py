@@ -10,6 +10,7 @@ def summarize(capture: Capture) -> dict:
     centers = capture.camera_centers()
     lo, hi = centers.min(axis=0), centers.max(axis=0)
     out = {"root": str(capture.root), "format": capture.format, "unit": capture.unit, "splits": {},
+           "up": capture.up_axis(), "up_recorded": capture.up is not None,
            "camera_extent": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()}}
     for s in SPLITS:
         frames = capture.split(s)
@@ -31,7 +32,8 @@ def format_summary(s: dict) -> str:
     unit = s["unit"] if s["unit"] != "unknown" else "units (scale unknown)"
     size = s["camera_extent"]["size"]
     lines = [f"dataset  {s['root']}", f"format   {s['format']}",
-             f"cameras  span {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} {unit}"]
+             f"cameras  span {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} {unit}; up {s['up']} "
+             f"({'recorded' if s['up_recorded'] else 'from the cameras'})"]
     for name, sp in s["splits"].items():
         if not sp["frames"]:
             lines.append(f"{name:<8} 0 frames")

@@ -102,7 +102,7 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
     with atomic_dir(out_dir) as tmp:
         (tmp / "views").mkdir()
         metrics = score(head, views, localizer, capture, job, tmp)
-        meta = {"unit": capture.unit, "up": capture.up}
+        meta = {"unit": capture.unit, "up": capture.up_axis()}  # recorded in the files: exports stand upright
         with torch.no_grad():
             parts = [view_gaussians(head, v) for v in views]
         for v, g in list(zip(views, parts))[:: max(1, len(views) // max(job.write_views, 1))][: job.write_views]:
