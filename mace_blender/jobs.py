@@ -90,13 +90,15 @@ def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> list["cam
 
 def summary_lines(info: dict) -> list[str]:
     """The panel's few lines on a map (``mace info --json``): experts and gate, the mapping cameras' extent
-    (x, y, z of the map's world frame, in the capture's unit), working resolution and encoder, landmarks."""
+    (x, y, z of the map's world frame, in the capture's unit) and the world's up axis, working resolution and
+    encoder, landmarks."""
     n = info["experts"]
     x, y, z = info["camera_extent"]
     unit = info.get("unit")
     unit = "units" if unit in (None, "unknown") else unit  # COLMAP and instant-ngp captures have no metric scale
     lines = [f"{n} expert{'s' if n != 1 else ''}" + (" + gate" if info.get("gate") else "") + f", {info['file_mb']:.1f} MB",
-             f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} {unit}",
+             f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} {unit}"
+             + (f", up {info['up']}" if info.get("up") else ""),  # not +z: the scene stands rotated in Blender
              f"short side {info['short_side']} px, encoder {_encoder_name(info['encoder']['spec'])}"]
     if info.get("landmarks"):
         lines.append(f"{info['landmarks']:,} landmarks for refinement")

@@ -111,13 +111,24 @@ def test_map_summary_lines_from_the_engines_json(tiny_map):
     lines = summary_lines(info)
     x, y, z = info["camera_extent"]
     assert lines[0] == f"1 expert, {info['file_mb']:.1f} MB"
-    assert lines[1] == f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} m"
+    assert lines[1] == f"{info['mapping_cameras']} cameras over {x:.1f} x {y:.1f} x {z:.1f} m, up +z"
     assert lines[2] == "short side 120 px, encoder xfeat"
     assert len(lines) == 3 + bool(info["landmarks"])
     many = summary_lines({**info, "experts": 4, "gate": True, "unit": "unknown", "landmarks": 119822,
                           "encoder": {"spec": "ace:/weights/of/ace/ace_encoder_pretrained.pt", "channels": 512}})
-    assert many[0].startswith("4 experts + gate, ") and many[1].endswith(" units")
+    assert many[0].startswith("4 experts + gate, ") and many[1].endswith(" units, up +z")
     assert many[2].endswith("encoder ace (ace_encoder_pretrained.pt)") and many[3] == "119,822 landmarks for refinement"
+    assert summary_lines({**info, "up": None})[1].endswith(" m")  # an engine from before the up axis
+
+
+def test_a_map_from_before_the_up_axis_has_its_cameras_say_it(tiny_map, tmp_path):
+    from mace_engine.cli.info import map_summary
+    from mace_engine.model.mapfile import load_map, save_map
+
+    m = load_map(tiny_map)
+    assert m.scene.pop("up") == "+z"  # the tiny town's scene.json states it, and the map keeps it
+    save_map(m, tmp_path / "old.mace")
+    assert map_summary(tmp_path / "old.mace")["up"] == "+z"  # its upright mapping cameras imply it
 
 
 def _scene_inputs(work: Path, tiny_scene: Path) -> None:
@@ -184,7 +195,7 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     # the Map field's summary, read in the background: experts, extent, working resolution
     at_once, lines, error, timer_done = res["summary_good"]
     assert at_once == "reading the map..." and not error and timer_done
-    assert lines[0].startswith("1 expert, ") and lines[1].endswith(" m") and "short side 120 px" in lines[2], lines
+    assert lines[0].startswith("1 expert, ") and lines[1].endswith(" m, up +z") and "short side 120 px" in lines[2], lines
     assert res["summary_restored"] == lines
     assert res["summary_missing"][:3] == [f"no file at {work / 'no_such.mace'}", [f"no file at {work / 'no_such.mace'}"], True]
     at_once, lines, error, _ = res["summary_bad"]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from export.conventions import estimate_up
 from export.io import SUFFIXES as SPLAT_SUFFIXES
 from export.io import read_splats
 from mace_engine.cli.common import add_read_options, read_options
@@ -67,6 +68,8 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             "mapping_cameras": len(cams),
             "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
+            # the capture's up axis; maps from before it was kept: the one their mapping cameras imply
+            "up": m.scene.get("up") or (estimate_up(np.array(centres)) if centres else None),
             "mapping_s": m.stats.get("mapping_s"), "config": m.config,
             "digest_sha256": m.digest,  # checked on load; None: a map from before content digests
             **({"mapping_cameras_list": cams} if cameras else {})}
@@ -109,7 +112,7 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"refine   {s['landmarks']} landmarks" + (f" (keypoint refinement{_subpixel_text(s['config'])})\n"
                                                      if s["landmarks"] else " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
-          f"{s['unit'] if s['unit'] not in (None, 'unknown') else 'units (scale unknown)'}; "
+          f"{s['unit'] if s['unit'] not in (None, 'unknown') else 'units (scale unknown)'}, up {s['up']}; "
           f"working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}\n"
           f"content  " + (f"SHA-256 {s['digest_sha256']} (checked)" if s["digest_sha256"]

@@ -168,7 +168,8 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
     scene_map = SceneMap(
         encoder=encoder.info.to_dict(), short_side=cfg.buffer.short_side, experts=heads,
         config={"map": _jsonable(asdict(cfg)), "experts": K},
-        scene={"unit": capture.unit, "format": capture.format, "root": str(capture.root), "mapping_cameras": cams},
+        scene={"unit": capture.unit, "up": capture.up_axis(), "format": capture.format, "root": str(capture.root),
+               "mapping_cameras": cams},
         stats=stats, gate=gate_info, landmarks=landmarks)
     if out is not None:
         save_map(scene_map, out)
