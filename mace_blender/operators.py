@@ -72,7 +72,7 @@ def poll_map_info() -> float | None:
 
 def stop_map_info() -> None:
     """Cancel a running ``mace info`` (a new map was picked, or the add-on is disabled)."""
-    job = _MAP_INFO.pop("job", None)
+    job = _MAP_INFO.get("job")
     _MAP_INFO.clear()
     if job is not None:
         job.cancel()

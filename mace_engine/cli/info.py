@@ -12,7 +12,7 @@ from export.io import SUFFIXES as SPLAT_SUFFIXES
 from export.io import read_splats
 from mace_engine.cli.common import add_read_options, read_options
 from mace_engine.data import load_capture
-from mace_engine.data.summary import format_summary, summarize
+from mace_engine.data.summary import format_summary, summarize, unit_text
 from mace_engine.errors import MaceError
 
 
@@ -112,7 +112,7 @@ def _map_info(path: Path, as_json: bool, cameras: bool = False) -> int:
           f"refine   {s['landmarks']} landmarks" + (f" (keypoint refinement{_subpixel_text(s['config'])})\n"
                                                      if s["landmarks"] else " (no keypoint refinement)\n") +
           f"scene    {s['mapping_cameras']} mapping cameras spanning {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} "
-          f"{s['unit'] if s['unit'] not in (None, 'unknown') else 'units (scale unknown)'}, up {s['up']}; "
+          f"{unit_text(s['unit'])}, up {s['up']}; "
           f"working short side {s['short_side']} px\n"
           f"mapping  {s['mapping_s'] or 0:.0f} s{_training_line(s['config'])}\n"
           f"content  " + (f"SHA-256 {s['digest_sha256']} (checked)" if s["digest_sha256"]

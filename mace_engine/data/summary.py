@@ -28,8 +28,13 @@ def summarize(capture: Capture) -> dict:
     return out
 
 
+def unit_text(unit: str | None) -> str:
+    """A capture's unit as a summary says it: ``m``, or ``units (scale unknown)`` for a non-metric capture."""
+    return "units (scale unknown)" if unit in (None, "unknown") else unit
+
+
 def format_summary(s: dict) -> str:
-    unit = s["unit"] if s["unit"] != "unknown" else "units (scale unknown)"
+    unit = unit_text(s["unit"])
     size = s["camera_extent"]["size"]
     lines = [f"dataset  {s['root']}", f"format   {s['format']}",
              f"cameras  span {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} {unit}; up {s['up']} "
