@@ -31,6 +31,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--formats", default="ply,glb,usdz", help="comma-separated: ply,glb,gltf,usda,usdc,usdz")
     p.add_argument("--up", default="auto", help="engine world up axis for glTF/USD (auto, +z, -y, ...)")
     p.add_argument("--blend", help="also save the scene as this .blend")
+    p.add_argument("--no-upright", dest="upright", action="store_false",
+                   help="in the .blend, leave the capture's world as it is (default: an empty 'MACE World' "
+                        "turns its up axis to Blender's +Z; the exported files are the same either way)")
     p.add_argument("--engine-python", default=None)
     return p.parse_args(argv)
 
@@ -66,12 +69,12 @@ def run(args: argparse.Namespace) -> str:
                                          args.intrinsics, str(out / "poses.json"))
         if job.wait() != "done":
             raise SystemExit(f"localization failed: {job.error()}")
-        recs, paths = jobs.read_localized(poses)
-        _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", paths)
+        recs, paths, up = jobs.read_localized(poses)
+        _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", paths, up=up, upright=args.upright)
         notes.append(f"{len(recs) - len(rejected)}/{len(recs)} photos localized")
     if args.splats:
         s, cams = read_splats(args.splats)
-        splats_bpy.import_splats(s, Path(args.splats).stem)
+        splats_bpy.import_splats(s, Path(args.splats).stem, cameras=cams, upright=args.upright)
         notes.append(f"{len(s)} Gaussians")
     s = scene_splats()
     if s is None:

@@ -162,6 +162,16 @@ def y_up_rotation(up: str) -> np.ndarray:
     return np.round(np.eye(3) + K + K @ K)
 
 
+#: Y-up world -> Z-up world, (x, y, z) -> (x, -z, y): Blender's glTF importer's conversion.
+Z_FROM_Y_UP_33 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def z_up_rotation(up: str) -> np.ndarray:
+    """Proper rotation (3x3, entries 0/+-1) taking the engine world to a Z-up world (Blender): the named
+    ``up`` axis goes to +Z; ``+z`` gives the identity. The Z-up twin of :func:`y_up_rotation`."""
+    return Z_FROM_Y_UP_33 @ y_up_rotation(up)
+
+
 def estimate_up(c2w_N44: np.ndarray) -> str:
     """The signed world axis closest to "up" for cameras held roughly upright: minus the mean of their
     OpenCV y (down) axes. Used by ``--up auto``."""

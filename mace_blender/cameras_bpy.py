@@ -1,16 +1,18 @@
 """Localized photos as Blender cameras.
 
 Engine camera-to-world ``c2w`` has OpenCV axes (x right, y down, z forward); a Blender camera looks down
-its local -Z with +Y up, so ``matrix_world = c2w @ diag(1, -1, -1, 1)`` (world axes unchanged: Blender's
-world is the engine's). Intrinsics: sensor 36 mm wide (fit horizontal), ``lens = fx * 36 / W``, principal
-point through ``shift_x/y`` (in units of the larger image side), fx != fy through the pixel aspect stored on
-the camera (applied to the scene when looking through it)."""
+its local -Z with +Y up, so a camera's own transform is ``c2w @ diag(1, -1, -1, 1)`` in the engine world,
+which the scene's "MACE World" empty (its parent, ``world_bpy``) stands upright in Blender's; without the
+empty ("Upright" off) that is its ``matrix_world``. Intrinsics: sensor 36 mm wide (fit horizontal),
+``lens = fx * 36 / W``, principal point through ``shift_x/y`` (in units of the larger image side), fx != fy
+through the pixel aspect stored on the camera (applied to the scene when looking through it)."""
 from __future__ import annotations
 
 import bpy
 import numpy as np
 from mathutils import Matrix
 
+from . import world_bpy
 from .assets import cameras as cams_mod
 from .assets import conventions
 
@@ -19,6 +21,7 @@ STATUS_COLORS = {"localized": (0.1, 0.8, 0.2, 1.0), "not localized": (0.9, 0.15,
 
 
 def matrix_world_from_c2w(c2w_44: np.ndarray) -> Matrix:
+    """Engine camera-to-world (OpenCV axes) -> a Blender camera's matrix in the same world."""
     return Matrix((np.asarray(c2w_44, dtype=np.float64) @ conventions.CV_TO_GL_44).tolist())
 
 
@@ -26,8 +29,10 @@ def c2w_from_matrix_world(M: Matrix) -> np.ndarray:
     return np.array(M, dtype=np.float64) @ conventions.CV_TO_GL_44
 
 
-def make_camera(rec: "cams_mod.CameraRecord", collection, image_path: str | None = None) -> bpy.types.Object:
-    """One camera object at ``rec``'s pose with its intrinsics, photo as background, custom properties."""
+def make_camera(rec: "cams_mod.CameraRecord", collection, image_path: str | None = None,
+                world: bpy.types.Object | None = None) -> bpy.types.Object:
+    """One camera object at ``rec``'s pose (a child of ``world``, the MACE World empty, when given) with its
+    intrinsics, photo as background, custom properties."""
     W, H, K = rec.width, rec.height, np.asarray(rec.K_33, dtype=np.float64)
     data = bpy.data.cameras.new(rec.name)
     data.sensor_fit = "HORIZONTAL"
@@ -47,7 +52,7 @@ def make_camera(rec: "cams_mod.CameraRecord", collection, image_path: str | None
         except RuntimeError:
             pass  # unreadable photo: the camera still stands, without a background
     obj = bpy.data.objects.new(rec.name, data)
-    obj.matrix_world = matrix_world_from_c2w(rec.c2w_44)
+    world_bpy.place(obj, np.array(matrix_world_from_c2w(rec.c2w_44)), world)
     obj["mace_status"] = rec.status
     obj["mace_inliers"] = int(rec.inliers)
     obj["mace_expert"] = -1 if rec.expert is None else int(rec.expert)
@@ -60,7 +65,8 @@ def make_camera(rec: "cams_mod.CameraRecord", collection, image_path: str | None
 
 
 def record_from_camera(obj: bpy.types.Object) -> "cams_mod.CameraRecord":
-    """Back to the engine's camera (exports): the stored K when there is one, else from lens and shift."""
+    """Back to the engine's camera (exports): the pose in the engine world (the MACE World empty undone), the
+    stored K when there is one, else from lens and shift."""
     W, H = (obj.get("mace_size") or [bpy.context.scene.render.resolution_x, bpy.context.scene.render.resolution_y])[:2]
     if obj.get("mace_K") is not None:
         K = np.array(obj["mace_K"], dtype=np.float64).reshape(3, 3)
@@ -70,7 +76,7 @@ def record_from_camera(obj: bpy.types.Object) -> "cams_mod.CameraRecord":
         side = max(W, H)
         K = np.array([[f, 0, (W - 1) / 2 - d.shift_x * side], [0, f, (H - 1) / 2 + d.shift_y * side], [0, 0, 1]])
     exp = obj.get("mace_expert", -1)
-    return cams_mod.CameraRecord(obj.name, K, int(W), int(H), c2w_from_matrix_world(obj.matrix_world),
+    return cams_mod.CameraRecord(obj.name, K, int(W), int(H), c2w_from_matrix_world(world_bpy.engine_matrix(obj)),
                                  status=str(obj.get("mace_status", "localized")), inliers=int(obj.get("mace_inliers", 0)),
                                  expert=None if exp < 0 else int(exp))
 
@@ -86,9 +92,18 @@ def use_camera(scene, obj: bpy.types.Object) -> None:
     scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = (1.0, a) if a >= 1 else (1 / a, 1.0)
 
 
-def add_cameras(records, collection_name: str, images: dict | None = None) -> tuple[bpy.types.Collection, list[str]]:
+def add_cameras(records, collection_name: str, images: dict | None = None, up: str | None = None,
+                upright: bool = True) -> tuple[bpy.types.Collection, list[str]]:
     """Localized records become cameras in a new collection (linked to the scene only once complete, so
-    an error never leaves a half-built collection); returns it and the names of the rejected photos."""
+    an error never leaves a half-built collection); returns it and the names of the rejected photos.
+    The cameras are children of the scene's MACE World (``world_bpy``): the one there is, else with
+    ``upright`` a new one standing ``up`` (the engine world's up axis; None: the one the cameras imply) at
+    Blender's +Z."""
+    posed = [r.c2w_44 for r in records if r.localized]
+    if up is None and posed:
+        up = conventions.estimate_up(np.stack(posed))
+    had_world = world_bpy.world_object() is not None
+    world = world_bpy.ensure_world(up, upright) if posed else world_bpy.world_object()
     coll = bpy.data.collections.new(collection_name)
     rejected = []
     try:
@@ -96,11 +111,13 @@ def add_cameras(records, collection_name: str, images: dict | None = None) -> tu
             if not rec.localized:
                 rejected.append(rec.name)
                 continue
-            make_camera(rec, coll, (images or {}).get(rec.name))
+            make_camera(rec, coll, (images or {}).get(rec.name), world)
     except Exception:
         for obj in list(coll.objects):
             bpy.data.objects.remove(obj)
         bpy.data.collections.remove(coll)
+        if world is not None and not had_world:
+            bpy.data.objects.remove(world)
         raise
     coll["mace_rejected"] = rejected
     bpy.context.scene.collection.children.link(coll)

@@ -9,6 +9,7 @@ import tempfile
 from pathlib import Path
 
 from .assets import cameras as cams_mod
+from .assets import conventions
 from .engine import EngineJob
 
 _TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; discard_output removes them
@@ -53,12 +54,16 @@ def discard_output(poses_json: str) -> None:
         _TEMP_DIRS.discard(folder)
 
 
-def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str]]:
-    """Records and {name: image path} from a poses.json."""
+def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str], str | None]:
+    """Records, {name: image path} and the map world's up axis (None: a poses.json without it) from a
+    poses.json."""
     recs = cams_mod.read_poses_json(Path(poses_json))
     data = json.loads(Path(poses_json).read_text())
+    if not isinstance(data, dict):  # a bare list of cameras
+        return recs, {}, None
     images = {r["name"]: r["image"] for r in data.get("frames", []) if r.get("image")}
-    return recs, images
+    up = data.get("up")
+    return recs, images, up if up in conventions.UP_AXES else None
 
 
 def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:
@@ -76,8 +81,8 @@ def map_info(job: EngineJob, state: str) -> dict:
     return info
 
 
-def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> list["cams_mod.CameraRecord"]:
-    """The map's mapping cameras (``mace info MAP --json --cameras``)."""
+def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> tuple[list["cams_mod.CameraRecord"], str | None]:
+    """The map's mapping cameras and its world's up axis (``mace info MAP --json --cameras``)."""
     job = start_map_info(python, map_path, cameras=True)
     try:
         state = job.wait(timeout)
@@ -85,7 +90,8 @@ def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> list["cam
         job.cancel()
         raise RuntimeError(f"the engine did not read {map_path} within {timeout:.0f} s") from None
     info = map_info(job, state)
-    return [cams_mod.camera_from_dict({**c, "status": "mapping", "inliers": 0}, map_path) for c in info["mapping_cameras_list"]]
+    recs = [cams_mod.camera_from_dict({**c, "status": "mapping", "inliers": 0}, map_path) for c in info["mapping_cameras_list"]]
+    return recs, info.get("up") if info.get("up") in conventions.UP_AXES else None
 
 
 def summary_lines(info: dict) -> list[str]:

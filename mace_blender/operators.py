@@ -8,7 +8,7 @@ import os
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from . import cameras_bpy, jobs, splats_bpy
+from . import cameras_bpy, jobs, splats_bpy, world_bpy
 from .assets import io
 from .preferences import ADDON_ID
 
@@ -45,6 +45,10 @@ def _map_path_changed(props, context) -> None:
     props.map_summary = "reading the map..."
     if not bpy.app.timers.is_registered(poll_map_info):
         bpy.app.timers.register(poll_map_info, first_interval=MAP_INFO_POLL_S)
+
+
+def _upright_changed(props, context) -> None:
+    world_bpy.set_upright(props.upright, props.id_data)  # id_data: the scene whose panel was switched
 
 
 def poll_map_info() -> float | None:
@@ -90,11 +94,11 @@ class MACE_OT_show_mapping_cameras(bpy.types.Operator):
     def execute(self, context):
         props = context.scene.mace
         try:
-            recs = jobs.map_cameras(_python(context), bpy.path.abspath(props.map_path))
+            recs, up = jobs.map_cameras(_python(context), bpy.path.abspath(props.map_path))
         except (RuntimeError, OSError, ValueError) as e:
             self.report({"ERROR"}, f"mapping cameras: {e}")
             return {"CANCELLED"}
-        coll, _ = cameras_bpy.add_cameras(recs, "MACE mapping cameras")
+        coll, _ = cameras_bpy.add_cameras(recs, "MACE mapping cameras", up=up, upright=props.upright)
         for obj in coll.objects:
             obj.data.display_size = 0.3
         self.report({"INFO"}, f"{len(recs)} mapping cameras")
@@ -165,8 +169,8 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             props.status = job.error()
             self.report({"ERROR"}, f"localization failed: {job.error()}")
             return {"CANCELLED"}
-        recs, images = jobs.read_localized(out)
-        _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images)
+        recs, images, up = jobs.read_localized(out)
+        _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images, up=up, upright=props.upright)
         props.status = f"{len(recs) - len(rejected)} localized, {len(rejected)} rejected"
         props.rejected = ", ".join(rejected)
         self.report({"INFO"}, props.status)
@@ -200,20 +204,26 @@ class MACE_OT_import_splats(bpy.types.Operator, ImportHelper):
         except (ValueError, ImportError) as e:  # AssetError, or no usable pxr for a USD file
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        obj = splats_bpy.import_splats(s, bpy.path.display_name_from_filepath(self.filepath))
+        upright = context.scene.mace.upright
+        obj = splats_bpy.import_splats(s, bpy.path.display_name_from_filepath(self.filepath), cameras=cams,
+                                       upright=upright)
         if cams:
-            cameras_bpy.add_cameras(cams, "MACE splat cameras")
+            cameras_bpy.add_cameras(cams, "MACE splat cameras", upright=upright)
         self.report({"INFO"}, f"{len(s)} Gaussians, {len(cams)} camera(s)")
         context.view_layer.objects.active = obj
         return {"FINISHED"}
 
 
 def scene_cameras() -> list:
+    """The localized query cameras, in the engine world."""
+    bpy.context.view_layer.update()  # children's world matrices follow a MACE World moved by a script
     return [cameras_bpy.record_from_camera(o) for c in bpy.data.collections if c.name.startswith("MACE queries")
             for o in c.objects if o.type == "CAMERA"]
 
 
 def scene_splats():
+    """Every splat object of the scene as one set, in the engine world (None: there is none)."""
+    bpy.context.view_layer.update()
     objs = [o for o in bpy.context.scene.objects if o.get("mace_splats")]
     if not objs:
         return None
@@ -248,6 +258,10 @@ class MACE_SceneProps(bpy.types.PropertyGroup):
                                        update=_map_path_changed)
     map_summary: bpy.props.StringProperty(default="", description="the map's summary, one line per row")
     map_summary_error: bpy.props.BoolProperty(default=False)
+    upright: bpy.props.BoolProperty(name="Upright", default=True, update=_upright_changed,
+                                    description="stand the capture upright: the first import makes an empty "
+                                                "'MACE World' that turns the map's up axis to Blender's +Z and "
+                                                "holds every camera and splat; exports stay in the engine's world")
     focal: bpy.props.FloatProperty(name="Focal (px)", default=0.0, min=0.0,
                                    description="focal length of the photos in pixels (0: the K file, or each photo's EXIF)")
     intrinsics_path: bpy.props.StringProperty(name="K file", subtype="FILE_PATH",

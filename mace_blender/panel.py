@@ -17,6 +17,7 @@ class MACE_PT_localize_splat(bpy.types.Panel):
         for i, line in enumerate(props.map_summary.splitlines()):
             col.label(text=line, icon=("ERROR" if props.map_summary_error else "INFO") if i == 0 else "BLANK1")
         col.operator("mace.show_mapping_cameras", icon="OUTLINER_OB_CAMERA")
+        col.prop(props, "upright")
         col.separator()
         col.label(text="Query photos")
         col.prop(props, "focal")

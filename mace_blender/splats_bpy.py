@@ -1,7 +1,8 @@
 """Gaussian splats in Blender, with their data intact (exports read it back).
 
 Both representations carry the attributes of Blender 5.3's native Gaussian splats, one point per Gaussian
-at its centre (world frame = the engine's): ``scale`` (linear, FLOAT_VECTOR), ``rotation`` (QUATERNION,
+at its centre, in the engine world (the object a child of the scene's "MACE World" empty, ``world_bpy``,
+which stands that world upright in Blender's): ``scale`` (linear, FLOAT_VECTOR), ``rotation`` (QUATERNION,
 w x y z), ``radiance:base`` (SH DC r g b + linear opacity, FLOAT_COLOR), ``radiance:sh_0..14`` (higher SH
 coefficients, FLOAT_VECTOR).
 - Blender >= 5.3: a POINTCLOUD with ``type = 'GAUSSIAN_SPLAT'``, which Cycles and EEVEE render as splats.
@@ -14,6 +15,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from . import world_bpy
+from .assets import io
 from .assets import splats as splats_mod
 
 GROUP = "MACE Splat Display"
@@ -92,10 +95,14 @@ def _mesh_data(s: "splats_mod.SplatSet", name: str):
 
 
 def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density: float | None = None,
-                  native: bool | None = None) -> bpy.types.Object:
+                  native: bool | None = None, cameras=(), upright: bool = True) -> bpy.types.Object:
     """A splat object in ``collection`` (default: the scene's). ``native`` (default: Blender >= 5.3) makes
-    a GAUSSIAN_SPLAT point cloud; otherwise a mesh whose display ``density`` defaults to about 200k points."""
+    a GAUSSIAN_SPLAT point cloud; otherwise a mesh whose display ``density`` defaults to about 200k points.
+    The object is a child of the scene's MACE World: the one there is, else with ``upright`` a new one
+    standing the splats' up axis (recorded in their file, else the one ``cameras`` imply, else -y) at
+    Blender's +Z."""
     s = s.checked(name)
+    world = world_bpy.ensure_world(io.resolve_up("auto", s, list(cameras)), upright)
     n = len(s)
     native = NATIVE_SPLATS if native is None else native
     obj = bpy.data.objects.new(name, _native_data(s, name) if native else _mesh_data(s, name))
@@ -109,12 +116,13 @@ def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density:
         mod[ident["Density"]] = float(density if density is not None else min(1.0, 200_000 / max(n, 1)))
         mod[ident["Point Size"]] = float(np.median(s.scales_N3) * 1.5)
     (collection or bpy.context.scene.collection).objects.link(obj)
+    world_bpy.place(obj, np.eye(4), world)
     return obj
 
 
 def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
-    """The splat set an object holds, in world coordinates (its own transform applied to centres and
-    rotations; scales multiplied by the object's uniform scale)."""
+    """The splat set an object holds, in the engine world (its transform there, ``world_bpy.engine_matrix``,
+    applied to centres and rotations; scales multiplied by its uniform scale)."""
     mesh = obj.data  # a Mesh or a (GAUSSIAN_SPLAT) PointCloud: the same attributes
     pos = _get(mesh, "position", "FLOAT_VECTOR", 3)
     base = _get(mesh, "radiance:base", "FLOAT_COLOR", 4)
@@ -122,7 +130,7 @@ def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
     sh = [base[:, None, :3]] + [_get(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", 3)[:, None] for i in range((degree + 1) ** 2 - 1)]
     s = splats_mod.SplatSet(pos, _get(mesh, "rotation", "QUATERNION", 4), _get(mesh, "scale", "FLOAT_VECTOR", 3),
                             base[:, 3], np.concatenate(sh, axis=1), {"up": obj.get("mace_up") or None})
-    M = np.array(obj.matrix_world, dtype=np.float64)
+    M = world_bpy.engine_matrix(obj)
     if not np.allclose(M, np.eye(4)):
         sc = np.cbrt(abs(np.linalg.det(M[:3, :3])))
         R = M[:3, :3] / sc

@@ -9,7 +9,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 from bpy_extras.object_utils import world_to_camera_view
-from mathutils import Vector
+from mathutils import Matrix, Vector
 
 zip_path, engine_python, map_path, work = sys.argv[1], sys.argv[2], sys.argv[3], Path(sys.argv[4])
 bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -41,7 +41,7 @@ out["splat_count"] = len(s1)
 out["splat_data"] = [obj.type, getattr(obj.data, "type", None) if obj.type == "POINTCLOUD" else None]
 
 # query cameras from a poses.json: pose and projection
-recs, images = jobs.read_localized(str(work / "poses.json"))
+recs, images, _ = jobs.read_localized(str(work / "poses.json"))
 coll, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images)
 out["rejected"] = rejected
 cam = coll.objects[0]
@@ -75,7 +75,7 @@ while job.poll() == "running":
 out["localize_state"] = job.poll()
 out["localize_ticks"] = ticks
 out["localize_progress"] = job.fraction
-r2, _ = jobs.read_localized(poses)
+r2, _, out["localized_up"] = jobs.read_localized(poses)
 out["localized"] = sum(r.localized for r in r2)
 out["queried"] = len(r2)
 out["experts_run"] = sorted({f["experts_run"] for f in json.loads(Path(poses).read_text())["frames"]})
@@ -133,5 +133,69 @@ scene.render.filepath = str(work / "scene_workbench.png")
 bpy.ops.render.render(write_still=True)
 out["render_written"] = (work / "scene_workbench.png").exists()
 bpy.ops.wm.save_as_mainfile(filepath=str(work / "scene.blend"))
+
+# Upright: a capture whose world is y-down (the tiny scene's objects turned by R, up -y) stands upright in
+# Blender under the MACE World empty, and exports stay in that y-down world, wherever the empty is moved.
+for o in list(bpy.data.objects):
+    bpy.data.objects.remove(o)
+R = conv.z_up_rotation("-y").T  # Blender / tiny world (z up) -> the capture's (y down)
+T = np.eye(4)
+T[:3, :3] = R
+sp = importlib.import_module(base + ".export.splats")
+cams_mod = importlib.import_module(base + ".export.cameras")
+s_y = s0.transformed(R)
+io.write_splats(work / "ydown.ply", sp.SplatSet(s_y.positions_N3, s_y.rotations_N4, s_y.scales_N3, s_y.opacities_N,
+                                                 s_y.sh_NK3, {"up": "-y"}))
+rec_y = cams_mod.CameraRecord("q_y.png", rec.K_33, rec.width, rec.height, T @ rec.c2w_44, inliers=50)
+(work / "poses_y.json").write_text(json.dumps({"up": "-y", "frames": [rec_y.to_dict()]}))
+assert bpy.ops.mace.import_splats(filepath=str(work / "ydown.ply")) == {"FINISHED"}
+recs_y, images_y, up_y = jobs.read_localized(str(work / "poses_y.json"))
+coll_y, _ = cameras_bpy.add_cameras(recs_y, "MACE queries", images_y, up=up_y, upright=scene.mace.upright)
+world_bpy = importlib.import_module(base + ".mace_blender.world_bpy")
+world = world_bpy.world_object()
+splat_obj = next(o for o in scene.objects if o.get("mace_splats"))
+cam_y = coll_y.objects[0]
+gl = rec.c2w_44 @ conv.CV_TO_GL_44  # the camera as it stands in the z-up tiny world
+
+
+def blender_splats(obj) -> np.ndarray:
+    """Splat centres where Blender shows them (its world frame)."""
+    M = np.array(obj.matrix_world)
+    return splats_bpy._get(obj.data, "position", "FLOAT_VECTOR", 3) @ M[:3, :3].T + M[:3, 3]
+
+
+def exported_diff(tag: str) -> list[float]:
+    """Export GLB and PLY through the operator; how far the files are from the y-down engine world."""
+    diffs = []
+    for fmt in ("glb", "ply"):
+        path = work / f"upright_{tag}.{fmt}"
+        assert bpy.ops.mace.export(filepath=str(path)) == {"FINISHED"}
+        s2, cams2 = io.read_splats(path)
+        diffs.append(float(np.abs(s2.positions_N3 - s_y.positions_N3).max()))
+        if fmt == "glb":
+            diffs.append(float(np.abs(cams2[0].c2w_44 - rec_y.c2w_44).max()))
+        else:
+            diffs.append(0.0 if s2.meta.get("up") == "-y" else float("inf"))
+    return diffs
+
+
+out["upright_world"] = [world is not None and world.name, world and world.get("mace_up"),
+                        splat_obj.parent == world, cam_y.parent == world, up_y]
+out["upright_pose_diff"] = float(np.abs(np.array(cam_y.matrix_world) - gl).max())  # stands as in the z-up world
+out["upright_camera_up_z"] = float(np.array(cam_y.matrix_world)[2, 1])  # its local +Y (up) along Blender's +Z
+out["upright_splat_diff"] = float(np.abs(blender_splats(splat_obj) - s0.positions_N3).max())
+out["upright_export"] = exported_diff("as_made")
+world.matrix_world = Matrix.Translation((5.0, -2.0, 1.0)) @ Matrix.Rotation(0.7, 4, "Z") @ world.matrix_world
+out["upright_export_moved"] = exported_diff("moved")  # the user placed the capture; the files do not move
+out["upright_moved_pose_diff"] = float(np.abs(np.array(cam_y.matrix_world) - gl).max())  # (it did move in Blender)
+scene.mace.upright = False  # out of the empty: Blender's world = the engine's (y down), nothing lost
+out["upright_off"] = [world_bpy.world_object() is None, cam_y.parent is None, splat_obj.parent is None,
+                      float(np.abs(np.array(cam_y.matrix_world) - rec_y.c2w_44 @ conv.CV_TO_GL_44).max())]
+out["upright_off_export"] = exported_diff("off")
+scene.mace.upright = True  # back under a new empty, upright by the splats' recorded axis
+bpy.context.view_layer.update()
+out["upright_on_again"] = [world_bpy.world_object().get("mace_up"), cam_y.parent == world_bpy.world_object(),
+                           float(np.abs(np.array(cam_y.matrix_world) - gl).max())]
+bpy.ops.wm.save_as_mainfile(filepath=str(work / "upright.blend"))
 bpy.ops.preferences.addon_disable(module=base)
 print("@@RESULT " + json.dumps(out))

@@ -202,6 +202,18 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert error and len(lines) == 1 and lines[0].startswith("map not read: ") and "bad.mace" in lines[0], lines
     assert res["summary_switch"] == [True, True, True]
     assert (work / "scene_workbench.png").stat().st_size > 1000
+    assert res["localized_up"] == "+z"  # mace localize says the map world's up axis
+    # a y-down capture stands upright in Blender under the MACE World; its exports stay in its own world
+    assert res["upright_world"] == ["MACE World", "-y", True, True, "-y"], res["upright_world"]
+    assert res["upright_pose_diff"] < 1e-5 and res["upright_camera_up_z"] > 0.99
+    assert res["upright_splat_diff"] < 1e-5
+    for key in ("upright_export", "upright_export_moved", "upright_off_export"):
+        assert max(res[key]) < 1e-4, (key, res[key])  # splats, camera pose, PLY up axis
+    assert res["upright_moved_pose_diff"] > 1.0  # moving the empty did move the capture in Blender
+    off = res["upright_off"]
+    assert off[:3] == [True, True, True] and off[3] < 1e-5, off  # Upright off: engine world = Blender's
+    on = res["upright_on_again"]
+    assert on[:2] == ["-y", True] and on[2] < 1e-5, on
 
 
 def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):

@@ -2,7 +2,7 @@ import numpy as np
 
 from export.conventions import (backproject_depth, c2w_opencv_to_opengl, c2w_opengl_to_opencv, invert_rigid,
                                 matrix_to_quat_wxyz, project_points, project_points_w2c, project_to_so3,
-                                quat_wxyz_to_matrix, rotation_error)
+                                quat_wxyz_to_matrix, rotation_error, UP_AXES, y_up_rotation, z_up_rotation)
 
 
 def random_rotation(rng):
@@ -55,3 +55,15 @@ def test_rotation_checks():
     assert rotation_error(R * 1.01) > 1e-3
     assert rotation_error(-R) == float("inf")  # reflection
     assert np.allclose(project_to_so3(R + 1e-4 * rng.normal(size=(3, 3))), R, atol=1e-3)
+
+
+def test_up_axis_rotations_stand_every_axis_up():
+    """Blender (Z-up) and glTF / USD (Y-up) views of a world whose up is any signed axis: that axis goes to
+    +Z / +Y by a proper rotation; +z is Blender's own (identity), and the Z-up view is the Y-up one turned
+    as Blender's glTF importer turns it."""
+    for up, u in UP_AXES.items():
+        for R, target in ((z_up_rotation(up), [0, 0, 1]), (y_up_rotation(up), [0, 1, 0])):
+            assert np.allclose(R @ u, target) and np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1)
+        assert np.allclose(z_up_rotation(up), np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]) @ y_up_rotation(up))
+    assert np.array_equal(z_up_rotation("+z"), np.eye(3))
+    assert np.array_equal(z_up_rotation("-z"), np.diag([1.0, -1.0, -1.0]))  # Strecha: a half turn about x

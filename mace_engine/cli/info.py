@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from export.conventions import estimate_up
 from export.io import SUFFIXES as SPLAT_SUFFIXES
 from export.io import read_splats
 from mace_engine.cli.common import add_read_options, read_options
@@ -54,8 +53,7 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
     h = m.experts[0]  # width and blocks: one config for every expert of a map
     per_expert = [e.cfg.n_centres for e in m.experts]
     cams = m.scene.get("mapping_cameras", [])
-    centres = [c["c2w"] for c in cams]
-    pos = np.array(centres)[:, :3, 3] if centres else np.zeros((1, 3))
+    pos = np.array([c["c2w"] for c in cams])[:, :3, 3] if cams else np.zeros((1, 3))
     return {"path": str(path), "file_mb": path.stat().st_size / 1e6, "encoder": m.encoder,
             "short_side": m.short_side, "experts": len(m.experts), "head_width": h.cfg.width,
             "head_blocks": h.cfg.blocks,
@@ -68,8 +66,7 @@ def map_summary(path: Path, cameras: bool = False) -> dict:
             "mapping_cameras": len(cams),
             "landmarks": 0 if m.landmarks is None else len(m.landmarks),
             "unit": m.scene.get("unit"), "camera_extent": (pos.max(0) - pos.min(0)).tolist(),
-            # the capture's up axis; maps from before it was kept: the one their mapping cameras imply
-            "up": m.scene.get("up") or (estimate_up(np.array(centres)) if centres else None),
+            "up": m.up,
             "mapping_s": m.stats.get("mapping_s"), "config": m.config,
             "digest_sha256": m.digest,  # checked on load; None: a map from before content digests
             **({"mapping_cameras_list": cams} if cameras else {})}

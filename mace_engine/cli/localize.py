@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
     with atomic_file(args.out, "w") as f:
         json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
                                  "K in OpenCV pixel convention at the image file's resolution",
+                   "up": loc.map.up,  # the map's world up axis: Blender stands the cameras upright by it
                    "frames": rows}, f, indent=1)
     n_ok = sum(r["localized"] for r in rows)
     print(f"{n_ok}/{len(rows)} localized; wrote {args.out}")

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from export.conventions import estimate_up
 from mace_engine.atomic import atomic_file
 from mace_engine.errors import MaceError
 from mace_engine.model.gate import gate_from_state_dict
@@ -82,6 +83,15 @@ class SceneMap:
         """The ``MapConfig`` the map was built with, as saved (plain values; sections such as ``"buffer"`` or
         ``"triangulation"`` are dicts); ``{}`` for maps from before it was recorded."""
         return self.config.get("map", {})
+
+    @property
+    def up(self) -> str | None:
+        """The capture's up axis in the map's world (``+z``, ``-y``, ...): as the map recorded it, else (maps
+        from before it was kept) the one its mapping cameras imply; None without either."""
+        if self.scene.get("up"):
+            return self.scene["up"]
+        cams = self.scene.get("mapping_cameras", [])
+        return estimate_up(np.array([c["c2w"] for c in cams], dtype=np.float64)) if cams else None
 
     def expert_bytes(self) -> int:
         return sum(p.numel() * 2 for p in self.experts[0].parameters())  # stored in fp16
