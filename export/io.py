@@ -29,9 +29,9 @@ def _suffix(path: Path) -> str:
     return sfx
 
 
-def resolve_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str:
-    """``auto``: the up axis the splats' file recorded, else the one the cameras imply, else ``-y``
-    (OpenCV-style worlds, y down)."""
+def known_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str | None:
+    """The engine world's up axis where something says it: ``up`` when not ``auto``, else the one the
+    splats' file recorded, else the one the cameras imply; None where nothing does."""
     if up != "auto":
         if up not in UP_AXES:
             raise AssetError("--up", f"must be auto or one of {', '.join(UP_AXES)}, got {up!r}")
@@ -39,29 +39,38 @@ def resolve_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str:
     if splats.meta.get("up") in UP_AXES:
         return splats.meta["up"]
     posed = [c.c2w_44 for c in cameras if c.localized]
-    if posed:
-        return estimate_up(np.stack(posed))
-    log.info("no recorded up axis and no cameras: assuming -y (OpenCV-style world)")
-    return "-y"
+    return estimate_up(np.stack(posed)) if posed else None
+
+
+def resolve_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str:
+    """:func:`known_up`, else ``-y`` (OpenCV-style worlds, y down: what a 3DGS tool's COLMAP world mostly is)."""
+    found = known_up(up, splats, cameras)
+    if found is None:
+        log.info("no recorded up axis and no cameras: assuming -y (OpenCV-style world)")
+    return found or "-y"
 
 
 def write_splats(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), up: str = "auto",
                  full_sh: bool = False) -> str:
-    """Write any format (atomically); returns the up axis used for Y-up formats."""
+    """Write any format (atomically); returns the up axis used for Y-up formats. The file records the axis
+    only where it is known (:func:`known_up`): the ``-y`` assumption orients glTF / USD but is not written
+    down as if someone had said it, so a later export with cameras can still find the right one."""
     from . import gltf, ply, splat_web, usd
 
     sfx = _suffix(path)
     cameras = list(cameras)
-    up = resolve_up(up, splats, cameras)
+    known = known_up(up, splats, cameras)
+    up = resolve_up(up, splats, cameras) if known is None else known
+    meta = {k: v for k, v in splats.meta.items() if k != "up"}
     s = SplatSet(splats.positions_N3, splats.rotations_N4, splats.scales_N3, splats.opacities_N, splats.sh_NK3,
-                 {**splats.meta, "up": up})
+                 {**meta, "up": known} if known else meta)
     R = y_up_rotation(up)
     if sfx == ".ply":
         ply.write_ply(path, s, full_sh=full_sh)
     elif sfx == ".splat":
         splat_web.write_splat(path, s)
     elif sfx in (".glb", ".gltf"):
-        gltf.write_gltf(path, s, cameras, R, up)
+        gltf.write_gltf(path, s, cameras, R, known or "")
     else:
         usd.write_usd(path, s, cameras, R, UNIT_METERS.get(s.meta.get("unit", "m"), 1.0))
     return up

@@ -72,6 +72,22 @@ def test_round_trip_every_format(tmp_path, fmt, degree):
         np.testing.assert_allclose(c.K_33, cam.K_33, atol=1e-9)
 
 
+@pytest.mark.parametrize("fmt", ["ply", "glb", "usda"])
+def test_an_assumed_up_axis_is_not_recorded(tmp_path, fmt):
+    """Splats from a tool that says no up axis, written without cameras: -y orients the Y-up formats, but
+    the file does not record it as known, so exporting it later with the capture's cameras stands it by
+    theirs (a recorded -y would win over them and lay a z-up capture on its side)."""
+    s = random_splats()
+    assert write_splats(tmp_path / f"a.{fmt}", s) == "-y"
+    r, _ = read_splats(tmp_path / f"a.{fmt}")
+    assert "up" not in r.meta, r.meta
+    assert_same(s, r)  # the Y-up formats' rotation (-y: a half turn about x) is undone on reading
+    assert write_splats(tmp_path / "b.glb", r, [a_camera()]) == "+z"  # a_camera: a z-up world
+    assert read_splats(tmp_path / "b.glb")[0].meta["up"] == "+z"
+    assert write_splats(tmp_path / "c.ply", r, up="-z") == "-z"  # said by the user: recorded
+    assert read_splats(tmp_path / "c.ply")[0].meta["up"] == "-z"
+
+
 def test_ply_layout_is_inria(tmp_path):
     from plyfile import PlyData
 
@@ -409,6 +425,9 @@ def test_cli_converts_with_cameras(tmp_path):
     info = json.loads(mace("info", str(tmp_path / "b.glb"), "--json"))
     assert info["count"] == 500 and info["sh_degree"] == 0 and info["cameras"] == 1 and info["up"] == "+z"
     np.testing.assert_allclose(info["bounds_min"], s.positions_N3.min(axis=0), rtol=1e-6)
+    write_splats(tmp_path / "foreign.ply", s)  # no axis recorded, no cameras: -y, and the user is told
+    said = mace("export", str(tmp_path / "foreign.ply"), "-o", str(tmp_path / "f.glb"))
+    assert said.rstrip().endswith("up -y (assumed: no axis recorded and no cameras; give --up or --cameras)"), said
 
 
 def test_usd_without_a_usable_pxr_says_what_to_install(tmp_path):

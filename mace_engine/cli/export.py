@@ -6,7 +6,7 @@ from pathlib import Path
 
 from export.cameras import read_poses_json
 from export.conventions import UP_AXES
-from export.io import SUFFIXES, read_splats, write_splats
+from export.io import SUFFIXES, known_up, read_splats, write_splats
 
 
 def register(sub) -> None:
@@ -30,5 +30,7 @@ def run(args: argparse.Namespace) -> int:
         cameras = read_poses_json(args.cameras)
     up = write_splats(args.out, splats, cameras, up=args.up, full_sh=args.full_sh)
     n_cam = sum(c.localized for c in cameras)
-    print(f"wrote {args.out}: {len(splats)} Gaussians (SH degree {splats.sh_degree}), {n_cam} camera(s), up {up}")
+    assumed = " (assumed: no axis recorded and no cameras; give --up or --cameras)" if known_up(
+        args.up, splats, cameras) is None else ""
+    print(f"wrote {args.out}: {len(splats)} Gaussians (SH degree {splats.sh_degree}), {n_cam} camera(s), up {up}{assumed}")
     return 0
