@@ -7,6 +7,10 @@
 Photos: the engine's types (.bmp .jpeg .jpg .png .tif .tiff .webp); without --focal / --intrinsics each
 photo's EXIF focal length gives K. Uses the add-on's own code paths (mace_blender, export/). The engine
 (torch) runs as a subprocess: --engine-python, else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
+The scene: run on Blender's startup file (no .blend opened), it starts empty (no default cube, light,
+camera); run on a .blend (``blender -b mine.blend -P export_scene.py -- ...``), the cameras and splats are
+added to it. The capture stands upright under a "MACE World" empty, as in the panel (``--no-upright``: in the
+engine's world); the exported files are the same either way.
 Exit code 0 on success; otherwise 1 and one line on stderr saying why.
 """
 from __future__ import annotations
@@ -54,6 +58,8 @@ def run(args: argparse.Namespace) -> str:
     from mace_blender import cameras_bpy, jobs, splats_bpy
     from mace_blender.operators import scene_cameras, scene_splats
 
+    if not bpy.data.filepath:  # Blender's startup scene, not a .blend the user opened: no default cube in the output
+        bpy.ops.wm.read_homefile(use_empty=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     notes = []

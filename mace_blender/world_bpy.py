@@ -53,8 +53,8 @@ def ensure_world(up: str | None, upright: bool = True, scene=None) -> bpy.types.
 
 def set_upright(upright: bool, scene=None) -> None:
     """The panel's "Upright" switched: on, the MACE objects already in the scene move under a new MACE
-    World (up axis: the splats' recorded one, else the one the cameras imply; none of either: the next import
-    makes it); off, they leave it for Blender's world at their engine-world transforms, and it is removed."""
+    World (up axis: the splats' recorded one, else the one the cameras imply, else -y; no MACE objects: the
+    next import makes it); off, they leave it for Blender's world at their engine-world transforms, and it is removed."""
     scene = scene or bpy.context.scene
     world = world_object(scene)
     if not upright:
@@ -68,11 +68,11 @@ def set_upright(upright: bool, scene=None) -> None:
         return
     if world is not None:
         return
-    ups = [o.get("mace_up") for o in scene.objects if o.get("mace_splats") and o.get("mace_up") in conventions.UP_AXES]
-    c2w = [np.array(o.matrix_world, dtype=np.float64) @ conventions.CV_TO_GL_44 for o in scene.objects
-           if _is_mace(o) and o.type == "CAMERA"]
-    if ups or c2w:
-        ensure_world(ups[0] if ups else conventions.estimate_up(np.stack(c2w)), True, scene)
+    objs = [o for o in scene.objects if _is_mace(o)]
+    ups = [o.get("mace_up") for o in objs if o.get("mace_splats") and o.get("mace_up") in conventions.UP_AXES]
+    c2w = [np.array(o.matrix_world, dtype=np.float64) @ conventions.CV_TO_GL_44 for o in objs if o.type == "CAMERA"]
+    if objs:  # the rule of the imports: recorded, else the cameras', else -y
+        ensure_world(ups[0] if ups else conventions.estimate_up(np.stack(c2w)) if c2w else "-y", True, scene)
 
 
 def _is_mace(obj) -> bool:

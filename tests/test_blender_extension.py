@@ -245,6 +245,16 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
         s, cams = read_splats(out / f"scene.{fmt}")
         assert len(s) == 5000 and (fmt == "ply" or len(cams) == n_loc)
     assert (out / "scene.blend").stat().st_size > 10_000
+    # the .blend: the capture under its MACE World, and nothing of Blender's startup scene (cube, light, camera)
+    probe = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); print('@@' + json.dumps("
+             "[[o.name, o.type, o.parent and o.parent.name] for o in bpy.data.objects]))")
+    r = subprocess.run([blender["python"], "-c", probe, str(out / "scene.blend")], capture_output=True, text=True,
+                       env=env, timeout=300)
+    objs = json.loads(next(l for l in r.stdout.splitlines() if l.startswith("@@"))[2:])
+    assert ["MACE World", "EMPTY", None] in objs and ["known", "POINTCLOUD" if _at_least(blender, 5, 3) else "MESH",
+                                                       "MACE World"] in objs, objs
+    cams = [o for o in objs if o[1] == "CAMERA"]
+    assert len(cams) == n_loc and all(o[2] == "MACE World" for o in cams) and len(objs) == n_loc + 2, objs
     # neither --focal nor --intrinsics: each photo's EXIF; these have none, and the engine's error comes through
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
                           str(work / "photos"), "--out", str(tmp_path / "x")], capture_output=True, text=True,
