@@ -76,7 +76,8 @@ def record_from_camera(obj: bpy.types.Object) -> "cams_mod.CameraRecord":
         side = max(W, H)
         K = np.array([[f, 0, (W - 1) / 2 - d.shift_x * side], [0, f, (H - 1) / 2 + d.shift_y * side], [0, 0, 1]])
     exp = obj.get("mace_expert", -1)
-    return cams_mod.CameraRecord(obj.name, K, int(W), int(H), c2w_from_matrix_world(world_bpy.engine_matrix(obj)),
+    c2w = c2w_from_matrix_world(world_bpy.engine_matrix(obj))
+    return cams_mod.CameraRecord(obj.name, K, int(W), int(H), c2w,
                                  status=str(obj.get("mace_status", "localized")), inliers=int(obj.get("mace_inliers", 0)),
                                  expert=None if exp < 0 else int(exp))
 

@@ -81,7 +81,8 @@ def map_info(job: EngineJob, state: str) -> dict:
     return info
 
 
-def map_cameras(python: str, map_path: str, timeout: float = 120.0) -> tuple[list["cams_mod.CameraRecord"], str | None]:
+def map_cameras(python: str, map_path: str,
+                timeout: float = 120.0) -> tuple[list["cams_mod.CameraRecord"], str | None]:
     """The map's mapping cameras and its world's up axis (``mace info MAP --json --cameras``)."""
     job = start_map_info(python, map_path, cameras=True)
     try:

@@ -54,7 +54,8 @@ def ensure_world(up: str | None, upright: bool = True, scene=None) -> bpy.types.
 def set_upright(upright: bool, scene=None) -> None:
     """The panel's "Upright" switched: on, the MACE objects already in the scene move under a new MACE
     World (up axis: the splats' recorded one, else the one the cameras imply, else -y; no MACE objects: the
-    next import makes it); off, they leave it for Blender's world at their engine-world transforms, and it is removed."""
+    next import makes it); off, they leave it for Blender's world at their engine-world transforms, and it
+    is removed."""
     scene = scene or bpy.context.scene
     world = world_object(scene)
     if not upright:
