@@ -1,6 +1,6 @@
 """Run in a fresh Python with bpy >= 5.3 (see test_blender_extension.py): import two splats through the
-installed extension as a native GAUSSIAN_SPLAT point cloud, render them with Cycles, print the colour at
-each splat and in an empty corner. argv: zip, work dir."""
+installed extension as a native GAUSSIAN_SPLAT point cloud (under a turned MACE World), render them with
+Cycles, print the colour at each splat and in an empty corner. argv: zip, work dir."""
 import importlib
 import json
 import sys
@@ -19,17 +19,23 @@ sh = importlib.import_module(base + ".export.sh")
 cameras_bpy = importlib.import_module(base + ".mace_blender.cameras_bpy")
 cams = importlib.import_module(base + ".export.cameras")
 
-# Two round splats 5 m in front of a camera at the origin looking along world +y (z up), 1 m left / right.
+# Two round splats 5 m in front of a camera at the origin looking along +y of a z-up world, 1 m left / right,
+# given in a y-down engine world (turned by R): the MACE World empty stands them upright again, and Cycles
+# renders the point cloud through its parent's transform.
+conv = importlib.import_module(base + ".export.conventions")
+R = conv.z_up_rotation("-y").T  # z-up world -> the engine's (up -y)
+T = np.eye(4)
+T[:3, :3] = R
 rgb = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-s = sp.SplatSet(np.array([[-1.0, 5.0, 0.0], [1.0, 5.0, 0.0]]), np.tile([1.0, 0, 0, 0], (2, 1)),
-                np.full((2, 3), 0.3), np.array([0.99, 0.99]), ((rgb - 0.5) / sh.C0)[:, None, :], {"up": "+z"})
+s = sp.SplatSet(np.array([[-1.0, 5.0, 0.0], [1.0, 5.0, 0.0]]) @ R.T, np.tile([1.0, 0, 0, 0], (2, 1)),
+                np.full((2, 3), 0.3), np.array([0.99, 0.99]), ((rgb - 0.5) / sh.C0)[:, None, :], {"up": "-y"})
 scene = bpy.context.scene
 obj = splats_bpy.import_splats(s, "splats")
 c2w = np.eye(4)
 c2w[:3, 0], c2w[:3, 1], c2w[:3, 2] = [1, 0, 0], [0, 0, -1], [0, 1, 0]  # OpenCV camera: x right, y down, z forward
 W, H = 64, 48
 K = np.array([[50.0, 0, (W - 1) / 2], [0, 50.0, (H - 1) / 2], [0, 0, 1]])
-coll, _ = cameras_bpy.add_cameras([cams.CameraRecord("cam", K, W, H, c2w)], "cams", {})
+coll, _ = cameras_bpy.add_cameras([cams.CameraRecord("cam", K, W, H, T @ c2w)], "cams", {}, up="-y")
 cameras_bpy.use_camera(scene, coll.objects[0])
 world = bpy.data.worlds.new("black")
 world.use_nodes = True
@@ -47,5 +53,5 @@ img = bpy.data.images.load(scene.render.filepath)
 px = np.array(img.pixels[:], dtype=np.float32).reshape(H, W, 4)[::-1]  # Blender stores bottom row first
 u_left, u_right, v = int(round(K[0, 2] - 50.0 / 5.0)), int(round(K[0, 2] + 50.0 / 5.0)), int(round(K[1, 2]))
 out = {"left": px[v, u_left, :3].tolist(), "right": px[v, u_right, :3].tolist(), "corner": px[2, 2, :3].tolist(),
-       "data_type": obj.data.type}
+       "data_type": obj.data.type, "parent": obj.parent and obj.parent.get("mace_up")}
 print("@@RESULT " + json.dumps(out))

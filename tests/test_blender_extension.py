@@ -271,7 +271,8 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
 
 def test_native_splats_render_in_cycles(blender, built_zip, tmp_path):
     """Blender 5.3+: the imported GAUSSIAN_SPLAT point cloud renders in Cycles where the splats are, in
-    their colour (a red splat left of centre, a green one right, on black)."""
+    their colour (a red splat left of centre, a green one right, on black), through the MACE World empty
+    that stands their y-down world upright."""
     if not _at_least(blender, 5, 3):
         pytest.skip(f"bpy {blender['version']} has no native Gaussian splats (the mesh display is tested above)")
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
@@ -284,3 +285,4 @@ def test_native_splats_render_in_cycles(blender, built_zip, tmp_path):
     assert left[0] > 0.3 and left[0] > 3 * left[1], res  # red
     assert right[1] > 0.3 and right[1] > 3 * right[0], res  # green
     assert corner.max() < 0.05, res  # nothing where there is no splat
+    assert res["parent"] == "-y"  # they were given in a y-down world, rendered through the MACE World
