@@ -188,6 +188,12 @@ out["upright_export"] = exported_diff("as_made")
 world.matrix_world = Matrix.Translation((5.0, -2.0, 1.0)) @ Matrix.Rotation(0.7, 4, "Z") @ world.matrix_world
 out["upright_export_moved"] = exported_diff("moved")  # the user placed the capture; the files do not move
 out["upright_moved_pose_diff"] = float(np.abs(np.array(cam_y.matrix_world) - gl).max())  # (it did move in Blender)
+world.location.x += 3.0  # a script moves the empty, no depsgraph update, then another photo is imported
+late = cams_mod.CameraRecord("q_late.png", rec.K_33, rec.width, rec.height, T @ rec.c2w_44, inliers=50)
+cameras_bpy.add_cameras([late], "MACE queries", {}, up="-y")
+assert bpy.ops.mace.export(filepath=str(work / "upright_late.glb")) == {"FINISHED"}
+_, late_cams = io.read_splats(work / "upright_late.glb")
+out["upright_late_cameras"] = [float(np.abs(c.c2w_44 - rec_y.c2w_44).max()) for c in late_cams]
 scene.mace.upright = False  # out of the empty: Blender's world = the engine's (y down), nothing lost
 out["upright_off"] = [world_bpy.world_object() is None, cam_y.parent is None, splat_obj.parent is None,
                       float(np.abs(np.array(cam_y.matrix_world) - rec_y.c2w_44 @ conv.CV_TO_GL_44).max())]
