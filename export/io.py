@@ -44,10 +44,12 @@ def known_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str | No
 
 def resolve_up(up: str, splats: SplatSet, cameras: list[CameraRecord]) -> str:
     """:func:`known_up`, else ``-y`` (OpenCV-style worlds, y down: what a 3DGS tool's COLMAP world mostly is)."""
-    found = known_up(up, splats, cameras)
-    if found is None:
-        log.info("no recorded up axis and no cameras: assuming -y (OpenCV-style world)")
-    return found or "-y"
+    return known_up(up, splats, cameras) or _assumed_up()
+
+
+def _assumed_up() -> str:
+    log.info("no recorded up axis and no cameras: assuming -y (OpenCV-style world)")
+    return "-y"
 
 
 def write_splats(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (), up: str = "auto",
@@ -60,7 +62,7 @@ def write_splats(path: Path, splats: SplatSet, cameras: list[CameraRecord] = (),
     sfx = _suffix(path)
     cameras = list(cameras)
     known = known_up(up, splats, cameras)
-    up = resolve_up(up, splats, cameras) if known is None else known
+    up = known or _assumed_up()
     meta = {k: v for k, v in splats.meta.items() if k != "up"}
     s = SplatSet(splats.positions_N3, splats.rotations_N4, splats.scales_N3, splats.opacities_N, splats.sh_NK3,
                  {**meta, "up": known} if known else meta)

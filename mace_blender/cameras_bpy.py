@@ -52,7 +52,7 @@ def make_camera(rec: "cams_mod.CameraRecord", collection, image_path: str | None
         except RuntimeError:
             pass  # unreadable photo: the camera still stands, without a background
     obj = bpy.data.objects.new(rec.name, data)
-    world_bpy.place(obj, np.array(matrix_world_from_c2w(rec.c2w_44)), world)
+    world_bpy.place(obj, matrix_world_from_c2w(rec.c2w_44), world)
     obj["mace_status"] = rec.status
     obj["mace_inliers"] = int(rec.inliers)
     obj["mace_expert"] = -1 if rec.expert is None else int(rec.expert)
@@ -98,13 +98,13 @@ def add_cameras(records, collection_name: str, images: dict | None = None, up: s
     """Localized records become cameras in a new collection (linked to the scene only once complete, so
     an error never leaves a half-built collection); returns it and the names of the rejected photos.
     The cameras are children of the scene's MACE World (``world_bpy``): the one there is, else with
-    ``upright`` a new one standing ``up`` (the engine world's up axis; None: the one the cameras imply) at
-    Blender's +Z."""
+    ``upright`` a new one standing ``up`` (the engine world's up axis; None or not an axis: the one the
+    cameras imply) at Blender's +Z."""
     posed = [r.c2w_44 for r in records if r.localized]
-    if up is None and posed:
+    if up not in conventions.UP_AXES and posed:
         up = conventions.estimate_up(np.stack(posed))
-    had_world = world_bpy.world_object() is not None
-    world = world_bpy.ensure_world(up, upright) if posed else world_bpy.world_object()
+    existing = world_bpy.world_object()
+    world = world_bpy.ensure_world(up, upright) if posed else existing
     coll = bpy.data.collections.new(collection_name)
     rejected = []
     try:
@@ -117,7 +117,7 @@ def add_cameras(records, collection_name: str, images: dict | None = None, up: s
         for obj in list(coll.objects):
             bpy.data.objects.remove(obj)
         bpy.data.collections.remove(coll)
-        if world is not None and not had_world:
+        if world is not None and existing is None:
             bpy.data.objects.remove(world)
         raise
     coll["mace_rejected"] = rejected

@@ -9,7 +9,6 @@ import tempfile
 from pathlib import Path
 
 from .assets import cameras as cams_mod
-from .assets import conventions
 from .engine import EngineJob
 
 _TEMP_DIRS: set[str] = set()  # folders start_localize made for its poses.json; discard_output removes them
@@ -55,15 +54,13 @@ def discard_output(poses_json: str) -> None:
 
 
 def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str], str | None]:
-    """Records, {name: image path} and the map world's up axis (None: a poses.json without it) from a
-    poses.json."""
+    """Records, {name: image path} and the map world's up axis as the poses.json says it (None: it does not)."""
     recs = cams_mod.read_poses_json(Path(poses_json))
     data = json.loads(Path(poses_json).read_text())
     if not isinstance(data, dict):  # a bare list of cameras
         return recs, {}, None
     images = {r["name"]: r["image"] for r in data.get("frames", []) if r.get("image")}
-    up = data.get("up")
-    return recs, images, up if up in conventions.UP_AXES else None
+    return recs, images, data.get("up")
 
 
 def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:
@@ -92,7 +89,7 @@ def map_cameras(python: str, map_path: str,
         raise RuntimeError(f"the engine did not read {map_path} within {timeout:.0f} s") from None
     info = map_info(job, state)
     recs = [cams_mod.camera_from_dict({**c, "status": "mapping", "inliers": 0}, map_path) for c in info["mapping_cameras_list"]]
-    return recs, info.get("up") if info.get("up") in conventions.UP_AXES else None
+    return recs, info.get("up")
 
 
 def summary_lines(info: dict) -> list[str]:

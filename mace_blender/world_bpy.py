@@ -81,7 +81,7 @@ def _is_mace(obj) -> bool:
     return bool(obj.get("mace_splats")) or obj.get("mace_status") is not None
 
 
-def place(obj: bpy.types.Object, M_engine_44: np.ndarray, world: bpy.types.Object | None) -> None:
+def place(obj: bpy.types.Object, M_engine_44: "np.ndarray | Matrix", world: bpy.types.Object | None) -> None:
     """Put ``obj`` at ``M_engine_44`` (its matrix in the engine world): a child of ``world`` with that as
     its own transform, or (no world) straight into Blender's world."""
     M = Matrix(np.asarray(M_engine_44, dtype=np.float64).tolist())
