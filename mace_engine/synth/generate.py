@@ -46,7 +46,8 @@ class SynthConfig:
 
 
 def default_cache_dir() -> Path:
-    return Path(os.environ.get("MACE_CACHE", Path.home() / ".cache" / "mace"))
+    """``$MACE_CACHE`` (a directory, made absolute so logs say where) or ``~/.cache/mace``."""
+    return Path(os.environ.get("MACE_CACHE", Path.home() / ".cache" / "mace")).expanduser().resolve()
 
 
 def default_out(preset: str, seed: int) -> Path:
