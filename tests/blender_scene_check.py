@@ -203,5 +203,27 @@ bpy.context.view_layer.update()
 out["upright_on_again"] = [world_bpy.world_object().get("mace_up"), cam_y.parent == world_bpy.world_object(),
                            float(np.abs(np.array(cam_y.matrix_world) - gl).max())]
 bpy.ops.wm.save_as_mainfile(filepath=str(work / "upright.blend"))
+
+# A .blend saved before Upright existed: MACE objects at Blender's root in the engine world (y down), no empty,
+# and no "upright" value stored (so it reads as the default, on). Opened, it exports as it was; the next import
+# makes the empty and adopts them, standing upright.
+scene.mace.upright = False
+scene.mace.property_unset("upright")
+bpy.ops.wm.save_as_mainfile(filepath=str(work / "before_upright.blend"))
+bpy.ops.wm.open_mainfile(filepath=str(work / "before_upright.blend"))
+scene = bpy.context.scene
+out["old_blend_opened"] = [world_bpy.world_object() is None, scene.mace.upright,
+                           all(o.parent is None for o in scene.objects)]
+out["old_blend_export"] = exported_diff("old_blend")
+cameras_bpy.add_cameras([late], "MACE queries", {}, up="-y", upright=scene.mace.upright)
+world = world_bpy.world_object()
+bpy.context.view_layer.update()
+splat_obj = next(o for o in scene.objects if o.get("mace_splats"))
+old_cams = [o for o in scene.objects if o.type == "CAMERA"]
+out["old_blend_adopted"] = [world is not None and world.get("mace_up"), splat_obj.parent == world,
+                            len(old_cams), all(o.parent == world for o in old_cams)]
+out["old_blend_upright"] = [float(np.abs(blender_splats(splat_obj) - s0.positions_N3).max()),
+                            max(float(np.abs(np.array(o.matrix_world) - gl).max()) for o in old_cams)]
+out["old_blend_export_adopted"] = exported_diff("old_adopted")
 bpy.ops.preferences.addon_disable(module=base)
 print("@@RESULT " + json.dumps(out))

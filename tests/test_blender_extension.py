@@ -216,6 +216,12 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert off[:3] == [True, True, True] and off[3] < 1e-5, off  # Upright off: engine world = Blender's
     on = res["upright_on_again"]
     assert on[:2] == ["-y", True] and on[2] < 1e-5, on
+    # a .blend from before Upright: as it was until the next import, which adopts its objects upright
+    assert res["old_blend_opened"] == [True, True, True], res["old_blend_opened"]
+    assert max(res["old_blend_export"]) < 1e-4, res["old_blend_export"]
+    assert res["old_blend_adopted"] == ["-y", True, 3, True], res["old_blend_adopted"]
+    assert max(res["old_blend_upright"]) < 1e-5, res["old_blend_upright"]
+    assert max(res["old_blend_export_adopted"]) < 1e-4, res["old_blend_export_adopted"]
 
 
 def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):

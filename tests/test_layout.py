@@ -48,3 +48,17 @@ def test_running_the_cli_loads_no_bpy():
             "assert 'bpy' not in sys.modules, 'bpy loaded'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_no_render_or_cache_is_committed():
+    """The top-level folders are the layout's; a rendered scene or a cache (``MACE_CACHE`` pointed inside the
+    checkout, as ``MACE_CACHE=1`` once did) must not land in git. Checked on a git checkout only."""
+    r = subprocess.run(["git", "-C", str(REPO), "ls-files"], capture_output=True, text=True)
+    if r.returncode != 0:
+        import pytest
+
+        pytest.skip("not a git checkout")
+    tops = {p.split("/")[0] for p in r.stdout.splitlines() if "/" in p}
+    assert tops <= {".ci", "docs", "export", "mace_blender", "mace_engine", "scripts", "tests"}, sorted(tops)
+    renders = [p for p in r.stdout.splitlines() if "/synth/" in p and "-seed" in p]
+    assert not renders, renders[:5]
