@@ -1,12 +1,14 @@
 """Headless pipeline: localize photos -> cameras + splats in a Blender scene -> PLY / GLB / USD(Z) [+ .blend].
 
     blender -b -P export_scene.py -- --map scene.mace --images DIR --splats S.ply --out OUT \\
-        --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt]
+        --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt] [--splat-head SPLAT_DIR]
     python export_scene.py ...          (the same, where bpy is the installed module)
 
 Photos: the engine's types (.bmp .jpeg .jpg .png .tif .tiff .webp); without --focal / --intrinsics each
-photo's EXIF focal length gives K. Uses the add-on's own code paths (mace_blender, export/). The engine
-(torch) runs as a subprocess: --engine-python, else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
+photo's EXIF focal length gives K. --splat-head (the folder `mace splat` wrote) also turns each localized photo
+into Gaussian splats (one per pixel, at its localized pose), which join the scene and the exports. Uses the
+add-on's own code paths (mace_blender, export/). The engine (torch) runs as a subprocess: --engine-python,
+else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
 The scene: run on Blender's startup file (no .blend opened), it starts empty (no default cube, light,
 camera); run on a .blend (``blender -b mine.blend -P export_scene.py -- ...``), the cameras and splats are
 added to it. The capture stands upright under a "MACE World" empty, as in the panel (``--no-upright``: in the
@@ -31,6 +33,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     g.add_argument("--focal", type=float, help="focal length of the photos in pixels (neither: each photo's EXIF)")
     g.add_argument("--intrinsics", help="3x3 K file (OpenCV convention)")
     p.add_argument("--splats", help="splat file to import (.ply .glb .gltf .usd[acz] .splat)")
+    p.add_argument("--splat-head", help="also turn each localized photo into splats with this Gaussian head "
+                                        "(`mace splat`'s output folder or gaussian_head.pt; with --map)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--formats", default="ply,glb,usdz", help="comma-separated: ply,glb,gltf,usda,usdc,usdz")
     p.add_argument("--up", default="auto", help="engine world up axis for glTF/USD (auto, +z, -y, ...)")
@@ -72,19 +76,26 @@ def run(args: argparse.Namespace) -> str:
         if not images:
             raise SystemExit(f"{args.images}: no photos in it ({' / '.join(jobs.PHOTO_SUFFIXES)})")
         job, poses = jobs.start_localize(engine_python(args.engine_python), args.map, images, args.focal,
-                                         args.intrinsics, str(out / "poses.json"))
+                                         args.intrinsics, str(out / "poses.json"),
+                                         splat_head=str(Path(args.splat_head).resolve()) if args.splat_head else None)
         if job.wait() != "done":
             raise SystemExit(f"localization failed: {job.error()}")
         recs, paths, up = jobs.read_localized(poses)
         _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", paths, up=up, upright=args.upright)
         notes.append(f"{len(recs) - len(rejected)}/{len(recs)} photos localized")
+        splatted = jobs.photo_splats(poses)
+        if splatted:
+            splats_bpy.import_photo_splats(splatted, upright=args.upright)
+            notes.append(f"{len(splatted)} photos splatted")
+    elif args.splat_head:
+        raise SystemExit("--splat-head needs --map and --images (it splats the localized photos)")
     if args.splats:
         s, cams = read_splats(args.splats)
         splats_bpy.import_splats(s, Path(args.splats).stem, cameras=cams, upright=args.upright)
         notes.append(f"{len(s)} Gaussians")
     s = scene_splats()
     if s is None:
-        raise SystemExit("nothing to export: give --splats")
+        raise SystemExit("nothing to export: give --splats (or --splat-head)")
     cams = scene_cameras()
     for fmt in [f.strip().lower() for f in args.formats.split(",") if f.strip()]:
         write_splats(out / f"scene.{fmt}", s, cams, up=args.up)

@@ -27,10 +27,13 @@ def photos_in(folder: str | Path) -> list[str]:
 
 
 def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
-                   intrinsics: str | None = None, out: str | None = None, fallback: int = 0) -> tuple[EngineJob, str]:
+                   intrinsics: str | None = None, out: str | None = None, fallback: int = 0,
+                   splat_head: str | None = None) -> tuple[EngineJob, str]:
     """``mace localize`` in the background; returns the job and the poses.json it will write (in a temporary
     folder unless ``out`` is given: call ``discard_output`` once it is read). ``fallback``: experts tried after
-    the routed one on a photo it does not localize (``mace localize --fallback``)."""
+    the routed one on a photo it does not localize (``mace localize --fallback``). ``splat_head``: a Gaussian
+    head (``mace splat``'s folder or gaussian_head.pt) that also turns each localized photo into splats
+    (``photo_splats`` lists them)."""
     if out is None:
         folder = tempfile.mkdtemp(prefix="mace-localize-")
         _TEMP_DIRS.add(folder)
@@ -42,6 +45,8 @@ def start_localize(python: str, map_path: str, images: list[str], focal: float |
         args += ["--focal", str(focal)]  # neither: the engine reads each photo's EXIF focal length
     if fallback:
         args += ["--fallback", str(int(fallback))]
+    if splat_head:
+        args += ["--splat-head", splat_head]
     return EngineJob(python, args), out
 
 
@@ -61,6 +66,15 @@ def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict
         return recs, {}, None
     images = {r["name"]: r["image"] for r in data.get("frames", []) if r.get("image")}
     return recs, images, data.get("up")
+
+
+def photo_splats(poses_json: str) -> list[tuple[str, str]]:
+    """(photo name, its splat file) for each photo ``mace localize --splat-head`` turned into splats; the
+    files' paths in poses.json are relative to its folder."""
+    data = json.loads(Path(poses_json).read_text())
+    frames = data.get("frames", []) if isinstance(data, dict) else []
+    base = Path(poses_json).parent
+    return [(r["name"], str(base / r["splats"])) for r in frames if r.get("splats")]
 
 
 def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:

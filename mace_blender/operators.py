@@ -126,7 +126,8 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             job, out = jobs.start_localize(_python(context), bpy.path.abspath(props.map_path), images,
                                            focal=props.focal if not props.intrinsics_path else None,
                                            intrinsics=bpy.path.abspath(props.intrinsics_path) or None,
-                                           fallback=props.fallback)
+                                           fallback=props.fallback,
+                                           splat_head=bpy.path.abspath(props.splat_head) or None)
         except OSError as e:
             self.report({"ERROR"}, f"engine not started: {e}")
             return {"CANCELLED"}
@@ -171,7 +172,13 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         recs, images, up = jobs.read_localized(out)
         _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images, up=up, upright=props.upright)
-        props.status = f"{len(recs) - len(rejected)} localized, {len(rejected)} rejected"
+        splatted = jobs.photo_splats(out)
+        try:
+            splats_bpy.import_photo_splats(splatted, upright=props.upright)
+        except (ValueError, OSError) as e:  # AssetError names the file; the cameras stay
+            self.report({"ERROR"}, f"photo splats not imported: {e}")
+        props.status = f"{len(recs) - len(rejected)} localized, {len(rejected)} rejected" + (
+            f", {len(splatted)} splatted" if splatted else "")
         props.rejected = ", ".join(rejected)
         self.report({"INFO"}, props.status)
         return {"FINISHED"}
@@ -269,6 +276,9 @@ class MACE_SceneProps(bpy.types.PropertyGroup):
     fallback: bpy.props.IntProperty(name="Fallback experts", default=0, min=0, max=16,
                                     description="when the gate's expert does not localize a photo, this many more "
                                                 "experts (in the gate's order) try it; 0: one expert per photo")
+    splat_head: bpy.props.StringProperty(name="Splat head", subtype="FILE_PATH",
+                                         description="also turn each localized photo into Gaussian splats with "
+                                                     "this head (mace splat's gaussian_head.pt); empty: cameras only")
     running: bpy.props.BoolProperty(default=False)
     cancel_requested: bpy.props.BoolProperty(default=False)
     progress: bpy.props.FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")

@@ -23,6 +23,7 @@ class MACE_PT_localize_splat(bpy.types.Panel):
         col.prop(props, "focal")
         col.prop(props, "intrinsics_path")
         col.prop(props, "fallback")
+        col.prop(props, "splat_head")
         if props.running:
             col.progress(factor=props.progress, text=props.status or "localizing")
             col.operator("mace.cancel", icon="CANCEL")

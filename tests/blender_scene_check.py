@@ -1,6 +1,6 @@
 """Run in a fresh Python with bpy (see test_blender_extension.py): the installed extension's code paths on
-real files. argv: zip, engine python, map, work dir (with known.ply, poses.json, photos/). Prints one JSON
-line with what it measured."""
+real files. argv: zip, engine python, map, work dir (with known.ply, poses.json, photos/), Gaussian head
+(`mace splat`'s folder). Prints one JSON line with what it measured."""
 import json
 import sys
 import time
@@ -11,7 +11,7 @@ import numpy as np
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Matrix, Vector
 
-zip_path, engine_python, map_path, work = sys.argv[1], sys.argv[2], sys.argv[3], Path(sys.argv[4])
+zip_path, engine_python, map_path, work, head = sys.argv[1], sys.argv[2], sys.argv[3], Path(sys.argv[4]), sys.argv[5]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
 base = "bl_ext.user_default.mace_localize_splat"
@@ -67,7 +67,7 @@ for fmt in ("glb", "usdz", "ply"):
 
 # the localization job the modal operator polls, with the real engine and map
 photos = sorted(str(p) for p in (work / "photos").iterdir())
-job, poses = jobs.start_localize(engine_python, map_path, photos, focal=114.3, fallback=1)
+job, poses = jobs.start_localize(engine_python, map_path, photos, focal=114.3, fallback=1, splat_head=head)
 ticks = 0
 while job.poll() == "running":
     ticks += 1  # the "UI" keeps running while the engine works
@@ -79,6 +79,13 @@ r2, _, out["localized_up"] = jobs.read_localized(poses)
 out["localized"] = sum(r.localized for r in r2)
 out["queried"] = len(r2)
 out["experts_run"] = sorted({f["experts_run"] for f in json.loads(Path(poses).read_text())["frames"]})
+# each localized photo turned into splats by the head: one object per photo, under the MACE World, as the
+# operator imports them; Export then holds them with the rest
+photo_coll = splats_bpy.import_photo_splats(jobs.photo_splats(poses))
+out["photo_splats"] = sorted((o.get("mace_photo"), len(splats_bpy.splats_from_object(o)), o.parent.name)
+                             for o in photo_coll.objects)
+assert bpy.ops.mace.export(filepath=str(work / "with_photos.ply")) == {"FINISHED"}
+out["export_with_photo_splats"] = len(io.read_splats(work / "with_photos.ply")[0])
 jobs.discard_output(poses)
 out["temp_output_removed"] = not Path(poses).parent.exists()
 kept = work / "kept" / "poses.json"

@@ -164,13 +164,14 @@ def _scene_inputs(work: Path, tiny_scene: Path) -> None:
     (work / "point.json").write_text(json.dumps({"X": [9.0, 0.3, 2.4]}))
 
 
-def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scene, tmp_path):
+def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scene, tiny_splat_head, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
     _scene_inputs(work, tiny_scene)
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
     r = subprocess.run(["timeout", "600", blender["python"], str(REPO / "tests" / "blender_scene_check.py"), str(built_zip),
-                        sys.executable, str(tiny_map), str(work)], capture_output=True, text=True, env=env, cwd=tmp_path)
+                        sys.executable, str(tiny_map), str(work), str(tiny_splat_head)], capture_output=True, text=True,
+                       env=env, cwd=tmp_path)
     line = next((l for l in r.stdout.splitlines() if l.startswith("@@RESULT ")), None)
     assert line, r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(line[len("@@RESULT "):])
@@ -188,6 +189,10 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert res["localize_progress"] == 1.0
     # the job ran with --fallback 1 (an option the engine did not know would fail it above)
     assert set(res["experts_run"]) <= {1, 2}
+    # the head turned each localized photo into 160 x 120 Gaussians, one object each under the MACE World
+    assert len(res["photo_splats"]) == res["localized"] >= 2, res["photo_splats"]
+    assert all(n == 160 * 120 and parent == "MACE World" for _, n, parent in res["photo_splats"]), res["photo_splats"]
+    assert res["export_with_photo_splats"] == 5000 + 160 * 120 * res["localized"]
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
     assert res["temp_output_removed"] and res["chosen_output_kept"]  # no mace-localize-* folder left in /tmp
@@ -224,7 +229,7 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert max(res["old_blend_export_adopted"]) < 1e-4, res["old_blend_export_adopted"]
 
 
-def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
+def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, tmp_path):
     work = tmp_path / "in"
     work.mkdir()
     _scene_inputs(work, tiny_scene)
@@ -240,7 +245,7 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "MACE_ENGINE_PYTHON": sys.executable}
     cmd = ["timeout", "600", blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
            str(work / "photos"), "--focal", "114.3", "--splats", str(work / "known.ply"), "--out", str(out),
-           "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend")]
+           "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend"), "--splat-head", str(tiny_splat_head)]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "photos localized" in r.stdout and "5000 Gaussians" in r.stdout
@@ -249,9 +254,10 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     poses = json.loads((out / "poses.json").read_text())["frames"]
     assert sorted(Path(f["image"]).name for f in poses) == sorted(p.name for p in (work / "photos").iterdir())
     n_loc = sum(f["localized"] for f in poses)
-    for fmt in ("ply", "glb", "usdz"):
+    assert f"{n_loc} photos splatted" in r.stdout and all(("splats" in f) == f["localized"] for f in poses)
+    for fmt in ("ply", "glb", "usdz"):  # the known splats and each localized photo's 160 x 120
         s, cams = read_splats(out / f"scene.{fmt}")
-        assert len(s) == 5000 and (fmt == "ply" or len(cams) == n_loc)
+        assert len(s) == 5000 + 160 * 120 * n_loc and (fmt == "ply" or len(cams) == n_loc)
     assert (out / "scene.blend").stat().st_size > 10_000
     # the .blend: the capture under its MACE World, and nothing of Blender's startup scene (cube, light, camera)
     probe = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); print('@@' + json.dumps("
@@ -262,7 +268,9 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     assert ["MACE World", "EMPTY", None] in objs and ["known", "POINTCLOUD" if _at_least(blender, 5, 3) else "MESH",
                                                        "MACE World"] in objs, objs
     cams = [o for o in objs if o[1] == "CAMERA"]
-    assert len(cams) == n_loc and all(o[2] == "MACE World" for o in cams) and len(objs) == n_loc + 2, objs
+    assert len(cams) == n_loc and all(o[2] == "MACE World" for o in cams), objs
+    photo = [o for o in objs if o[0].endswith(" splats")]
+    assert len(photo) == n_loc and all(o[2] == "MACE World" for o in photo) and len(objs) == 2 * n_loc + 2, objs
     # neither --focal nor --intrinsics: each photo's EXIF; these have none, and the engine's error comes through
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
                           str(work / "photos"), "--out", str(tmp_path / "x")], capture_output=True, text=True,
@@ -270,11 +278,11 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tmp_path):
     assert bad.returncode == 1 and "no focal length in its EXIF" in bad.stderr, bad.stderr[-2000:]
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
-    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"
+    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats (or --splat-head)"
     # `blender -b -P export_scene.py -- ARGS` hands the script Blender's own argv: only what follows `--` counts
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "-b", "--", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
-    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats"
+    assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats (or --splat-head)"
 
 
 def test_native_splats_render_in_cycles(blender, built_zip, tmp_path):

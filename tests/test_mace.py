@@ -536,6 +536,36 @@ def test_interleaved_evaluation_gives_each_localizer_its_own_poses(k2_map, tiny_
         assert together[name]["summary"]["pct_localized"] == alone["summary"]["pct_localized"]
 
 
+def test_a_photo_splats_from_the_expert_that_localized_it(k2_map, tiny_scene):
+    """``make_view(expert=k)`` (photo splats after a fallback): the depths are expert k's, not the routed one's;
+    without it, or naming the routed expert, the view is the routed expert's."""
+    from mace_engine.data import load_capture
+    from mace_engine.data.images import load_frame_image
+    from mace_engine.encoders import encoder_from_info
+    from mace_engine.localize.localizer import Localizer
+    from mace_engine.model.mapfile import load_map
+    from mace_engine.splat.views import make_view
+
+    m = load_map(k2_map)
+    loc = Localizer(m, encoder_from_info(m.encoder, None))
+    frame = load_capture(tiny_scene).split("test")[0]
+    feats, _, routed, _ = loc.predict(load_frame_image(frame, m.short_side)[0])
+    other = 1 - routed
+    c2w = torch.as_tensor(frame.c2w_44, dtype=torch.float32)
+    h, w = feats.shape[1:]
+
+    def logdepth(expert):  # the camera-frame log z of that expert's points, as make_view computes it
+        z = ((loc.expert_points(feats, expert) - c2w[:3, 3]) @ c2w[:3, :3])[:, 2].clamp(0.05, 1000.0)
+        return torch.log(z).reshape(1, h, w)
+
+    by_default, by_routed, by_other = (make_view(loc, frame, expert=e) for e in (None, routed, other))
+    assert by_default.expert == by_routed.expert == routed and by_other.expert == other
+    assert torch.allclose(by_default.logdepth_1hw, logdepth(routed), atol=1e-5)
+    assert torch.equal(by_routed.logdepth_1hw, by_default.logdepth_1hw)
+    assert torch.allclose(by_other.logdepth_1hw, logdepth(other), atol=1e-5)
+    assert (by_other.logdepth_1hw - by_default.logdepth_1hw).abs().max() > 1e-2  # two experts, two depths
+
+
 def test_localization_bench_rejects_unknown_variants(tmp_path):
     """A typo in ``--variants`` is a one-line error naming the choices, before any mapping starts."""
     from mace_engine.bench.localization import run_localization_bench

@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -104,18 +105,10 @@ def test_head_gradients_flow_and_training_lowers_the_loss(tiny_map, tiny_scene):
     assert mean_loss() < 0.9 * before
 
 
-def test_splat_cli_writes_everything(tiny_map, tiny_scene, tmp_path):
-    # The scene without the generator's scene.json, as a user's capture comes: no recorded up axis, so the
-    # splat files must carry the one its cameras imply (+z for this town), not an OpenCV-style -y guess.
-    capture = tmp_path / "capture"
-    capture.mkdir()
-    for split in ("train", "test"):
-        (capture / split).symlink_to(tiny_scene / split, target_is_directory=True)
-    out = tmp_path / "splats"
-    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "splat", str(tiny_map), str(capture),
-                        "-o", str(out), "--minutes", "0.25", "--views", "6", "--eval-views", "2"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+def test_splat_cli_writes_everything(tiny_splat_head):
+    # The fixture's capture has no scene.json, as a user's comes: no recorded up axis, so the splat files must
+    # carry the one its cameras imply (+z for this town), not an OpenCV-style -y guess.
+    out = tiny_splat_head
     m = json.loads((out / "metrics.json").read_text())
     assert {"input_view", "heldout_view", "train_s", "n_gaussians"} <= set(m)
     assert m["input_view"]["psnr"] > 15 and 0 < m["heldout_view"]["ssim"] <= 1
@@ -152,3 +145,62 @@ def test_per_scene_3dgs_baseline_fits_its_views_and_scores(tiny_map, tiny_scene)
     assert row["input_psnr"] > 12 and 0 < row["heldout_ssim"] <= 1
     first, last = np.mean([h["psnr"] for h in hist[:8]]), np.mean([h["psnr"] for h in hist[-8:]])
     assert last > first + 0.5, (first, last)
+
+
+def _localize(tiny_map, images, out, *extra):
+    K = images[0].parents[1] / "calibration" / f"{images[0].stem}.txt"
+    return subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "localize", str(tiny_map),
+                           *map(str, images), "--intrinsics", str(K), "-o", str(out), *map(str, extra)],
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, tiny_splat_head, tmp_path):
+    """``mace localize --splat-head``: one PLY per localized photo (one Gaussian per working-resolution pixel, in
+    the map's world, upright by its axis), none for a photo it does not localize; rendered at the photo's
+    localized pose, the splats give the photo back (a wrong pose convention or expert would not)."""
+    from PIL import Image
+
+    from mace_engine.data import Frame
+    from mace_engine.data.images import load_frame_image
+
+    images = sorted((tiny_scene / "test" / "rgb").iterdir())[:3]
+    blank = tmp_path / "blank.png"
+    Image.new("RGB", Image.open(images[0]).size, (128, 128, 128)).save(blank)
+    out = tmp_path / "out" / "poses.json"
+    r = _localize(tiny_map, [*images, blank], out, "--splat-head", tiny_splat_head / "gaussian_head.pt")
+    assert r.returncode == 0, r.stderr[-3000:]
+    frames = json.loads(out.read_text())["frames"]
+    assert [f["localized"] for f in frames][-1] is False and "splats" not in frames[-1]
+    assert all(("splats" in f) == f["localized"] for f in frames) and sum(f["localized"] for f in frames) >= 2
+    for f in frames[:-1]:
+        if not f["localized"]:
+            continue
+        assert f["splats"] == f"poses_splats/{Path(f['name']).stem}.ply"
+        s, _ = read_splats(out.parent / f["splats"])
+        assert len(s) == 160 * 120 and s.meta == {"unit": "m", "up": "+z"}, (len(s), s.meta)
+        frame = Frame(f["name"], "test", Path(f["image"]), f["width"], f["height"], np.array(f["K"]), np.eye(4))
+        img, K = load_frame_image(frame, 120)
+        g = Gaussians(*(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
+                        for x in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3)))
+        target = torch.as_tensor(img, dtype=torch.float32) / 255
+        c2w = torch.as_tensor(np.array(f["c2w"]), dtype=torch.float32)
+        at_pose = psnr(render(g, c2w, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)
+        moved = c2w.clone()
+        moved[:3, 3] += 2.0 * c2w[:3, 0]  # 2 m to the camera's right
+        off_pose = psnr(render(g, moved, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)
+        assert at_pose > 30 and at_pose > off_pose + 10, (f["name"], at_pose, off_pose)
+
+
+def test_photo_splats_refuse_a_bad_head_and_a_folder_they_would_replace(tiny_map, tiny_scene, tiny_splat_head,
+                                                                       tmp_path):
+    images = sorted((tiny_scene / "test" / "rgb").iterdir())[:1]
+    out = tmp_path / "poses.json"
+    r = _localize(tiny_map, images, out, "--splat-head", tiny_map)  # a map is not a head
+    assert r.returncode != 0 and "not a readable Gaussian head" in r.stderr and str(tiny_map) in r.stderr, r.stderr
+    r = _localize(tiny_map, images, out, "--splat-head", tmp_path / "nowhere")
+    assert r.returncode != 0 and "no Gaussian head there" in r.stderr, r.stderr
+    # the default folder would be replaced as a whole: one holding `mace splat`'s own files is refused, intact
+    before = sorted(p.name for p in tiny_splat_head.iterdir())
+    r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, "--splat-dir", tiny_splat_head)
+    assert r.returncode != 0 and "give another --splat-dir" in r.stderr, r.stderr
+    assert sorted(p.name for p in tiny_splat_head.iterdir()) == before and not out.exists()

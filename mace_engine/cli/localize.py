@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 
 from export.conventions import centred_intrinsics
-from mace_engine.atomic import atomic_file
+from export.io import write_splats
+from mace_engine.atomic import atomic_dir, atomic_file
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import Frame
 from mace_engine.data.exif import exif_focal_px
@@ -16,6 +19,7 @@ from mace_engine.data.images import image_size, load_frame_image
 from mace_engine.data.readers.textfiles import read_matrix
 from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
+from mace_engine.splat.photos import load_head, photo_splats
 
 
 def register(sub) -> None:
@@ -28,6 +32,12 @@ def register(sub) -> None:
     g.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
     # neither: each photo's EXIF focal length (see mace_engine/data/exif.py); a photo without it is an error
     p.add_argument("-o", "--out", type=Path, required=True, help="poses.json")
+    p.add_argument("--splat-head", type=Path, metavar="HEAD",
+                   help="also turn each localized photo into Gaussian splats (one per pixel, at its localized pose) "
+                        "with the head `mace splat` trained: its output folder or gaussian_head.pt")
+    p.add_argument("--splat-dir", type=Path, metavar="DIR",
+                   help="where those PLYs go, one per photo (default: OUT's name + _splats beside it, e.g. "
+                        "poses_splats/); replaced as a whole")
     add_pnp_options(p)
     p.set_defaults(func=run)
 
@@ -48,9 +58,43 @@ def intrinsics_for(path: Path, args: argparse.Namespace) -> tuple[np.ndarray, in
     return centred_intrinsics(f, w, h), w, h
 
 
+def splat_dir_for(args: argparse.Namespace) -> Path:
+    """The folder for the photos' PLYs: ``--splat-dir``, else ``<OUT stem>_splats`` beside OUT. Replaced as a
+    whole, so a folder holding anything but PLYs (a `mace splat` output, the user's files) is refused."""
+    d = args.splat_dir or args.out.with_name(f"{args.out.stem}_splats")
+    if d.exists():
+        if not d.is_dir():
+            raise MaceError(f"{d}: exists and is not a folder; give --splat-dir")
+        others = [p.name for p in d.iterdir() if p.suffix.lower() != ".ply"]
+        if others:
+            raise MaceError(f"{d}: holds files that are not photo splats ({', '.join(sorted(others)[:3])}); it would "
+                            f"be replaced, so give another --splat-dir")
+    return d
+
+
 def run(args: argparse.Namespace) -> int:
     loc = localizer_from_args(args)
-    rows = []
+    head = load_head(args.splat_head, loc.encoder.channels) if args.splat_head else None
+    splat_dir = splat_dir_for(args) if head is not None else None
+    with contextlib.ExitStack() as stack:  # the PLYs' folder replaces the old one only once every photo is done
+        tmp = stack.enter_context(atomic_dir(splat_dir)) if splat_dir is not None else None
+        rows = localize_all(loc, args, head, tmp, splat_dir)
+    with atomic_file(args.out, "w") as f:
+        json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
+                                 "K in OpenCV pixel convention at the image file's resolution",
+                   "up": loc.map.up,  # the map's world up axis: Blender stands the cameras upright by it
+                   "frames": rows}, f, indent=1)
+    n_ok = sum(r["localized"] for r in rows)
+    n_splat = sum("splats" in r for r in rows)
+    print(f"{n_ok}/{len(rows)} localized; wrote {args.out}" + (f" and {n_splat} photo splats in {splat_dir}" if head else ""))
+    return 0
+
+
+def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_dir: Path | None) -> list[dict]:
+    """One poses.json row per photo; with a head, each localized photo's splats written into ``tmp`` (the
+    folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder."""
+    meta = {k: v for k, v in {"unit": loc.map.scene.get("unit"), "up": loc.map.up}.items() if v}
+    rows, used = [], set()
     with Progress("localize", len(args.images)) as bar:
         for i, path in enumerate(args.images):
             K, w, h = intrinsics_for(path, args)
@@ -59,14 +103,21 @@ def run(args: argparse.Namespace) -> int:
             res = loc.localize(image, K_work)
             row = {"image": str(path), "name": path.name, "status": "localized" if res.pnp.localized else "not localized",
                    **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
+            if head is not None and res.pnp.localized:
+                name = unique_name(path.stem, used)
+                write_splats(tmp / f"{name}.ply", photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta))
+                row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)
-    with atomic_file(args.out, "w") as f:
-        json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
-                                 "K in OpenCV pixel convention at the image file's resolution",
-                   "up": loc.map.up,  # the map's world up axis: Blender stands the cameras upright by it
-                   "frames": rows}, f, indent=1)
-    n_ok = sum(r["localized"] for r in rows)
-    print(f"{n_ok}/{len(rows)} localized; wrote {args.out}")
-    return 0
+    return rows
+
+
+def unique_name(stem: str, used: set[str]) -> str:
+    """``stem``, or ``stem_2``, ``stem_3``... when photos from different folders share a name."""
+    name, n = stem, 1
+    while name in used:
+        n += 1
+        name = f"{stem}_{n}"
+    used.add(name)
+    return name

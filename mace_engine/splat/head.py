@@ -55,3 +55,12 @@ class GaussianHead(nn.Module):
                 "color": torch.sigmoid(o[:, 1:4] + logit_img),  # starts as the photo itself
                 "scale_factor": c.init_scale_px * torch.exp(o[:, 4:7].clamp(-4, 3)),
                 "quat": quat / quat.norm(dim=1, keepdim=True)}
+
+
+def head_from_state_dict(state_dict: dict) -> GaussianHead:
+    """A head with the architecture its weights imply (feature channels, width), loaded strictly: a
+    ``gaussian_head.pt`` of ``mace splat`` describes itself."""
+    stem_W = state_dict["stem.weight"]  # (width, in_channels + 1 log-depth channel, 1, 1)
+    head = GaussianHead(GaussianHeadConfig(in_channels=int(stem_W.shape[1]) - 1, width=int(stem_W.shape[0])))
+    head.load_state_dict(state_dict)
+    return head.eval()

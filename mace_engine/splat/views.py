@@ -54,11 +54,17 @@ def upsample_depth(logdepth_1hw: torch.Tensor, H: int, W: int, cell_offset_px: f
     return torch.exp(out[0, 0])
 
 
-def make_view(localizer: Localizer, frame: Frame, c2w_44: np.ndarray | None = None) -> SplatView:
+def make_view(localizer: Localizer, frame: Frame, c2w_44: np.ndarray | None = None,
+              expert: int | None = None) -> SplatView:
     """The view of ``frame`` at the map's working resolution; ``c2w_44`` overrides its pose (e.g. the
-    localized one for a photo without ground truth)."""
+    localized one for a photo without ground truth), ``expert`` the gate's choice of expert (e.g. the one
+    whose points localized it)."""
     image, K = load_frame_image(frame, localizer.map.short_side)
-    feats, pts_N3, expert, _ = localizer.predict(image)
+    feats, pts_N3, routed, _ = localizer.predict(image)
+    if expert is None or expert == routed:
+        expert = routed
+    else:
+        pts_N3 = localizer.expert_points(feats, expert)
     C, h, w = feats.shape
     c2w = torch.as_tensor(frame.c2w_44 if c2w_44 is None else c2w_44, dtype=torch.float32)
     cam_N3 = (pts_N3 - c2w[:3, 3]) @ c2w[:3, :3]  # world -> camera: R^T (X - t)

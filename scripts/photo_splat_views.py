@@ -1,0 +1,99 @@
+"""How the splats of new photos (``mace localize --splat-head``) hold up: each photo's splats rendered at its
+localized pose, at its ground-truth pose, and at the ground-truth pose of the nearest other photo of the
+capture (either split) looking within 45 degrees of the same way (a novel view), each against that pose's
+photo; PSNR / SSIM over the whole frame and the share of pixels the splats cover (alpha > 0.5).
+
+    python scripts/photo_splat_views.py MAP DATA POSES_JSON [--split test] [--json out.json] [--strip out.png]
+
+POSES_JSON: what ``mace localize MAP DATA/test/rgb/* --splat-head ... -o POSES_JSON`` wrote; photos pair with
+the split's frames by file stem. Prints a Markdown table and the means; ``--strip``: for the first photo,
+its photo | its splats at its true pose | the novel view's photo | its splats there."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.io import read_splats
+from mace_engine.data import load_capture
+from mace_engine.data.images import load_frame_image
+from mace_engine.model.mapfile import load_map
+from mace_engine.render import Gaussians, render
+from mace_engine.splat.metrics import psnr, ssim
+
+
+def gaussians(path: Path) -> Gaussians:
+    s, _ = read_splats(path)
+    return Gaussians(*(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
+                       for x in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3)))
+
+
+def score(g: Gaussians, c2w_44: np.ndarray, image_HW3: np.ndarray, K_33: np.ndarray, keep: list | None = None) -> dict:
+    """PSNR / SSIM / coverage of ``g`` rendered at ``c2w_44`` against ``image_HW3``; ``keep`` gets the pair."""
+    H, W = image_HW3.shape[:2]
+    o = render(g, torch.as_tensor(c2w_44, dtype=torch.float32), torch.as_tensor(K_33, dtype=torch.float32), W, H)
+    target = torch.as_tensor(image_HW3, dtype=torch.float32) / 255
+    pred = o.image_HW3.clamp(0, 1)
+    if keep is not None:
+        keep += [target.numpy(), pred.numpy()]
+    return {"psnr": psnr(pred, target), "ssim": ssim(pred, target), "covered": float((o.alpha_HW > 0.5).float().mean())}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("map", type=Path)
+    p.add_argument("data", type=Path)
+    p.add_argument("poses", type=Path)
+    p.add_argument("--split", default="test")
+    p.add_argument("--json", type=Path)
+    p.add_argument("--strip", type=Path)
+    a = p.parse_args()
+    strip: list = []
+    short_side = load_map(a.map).short_side
+    capture = load_capture(a.data)
+    frames = {Path(f.name).stem: f for f in capture.split(a.split)}
+    every = {Path(f.name).stem: f for f in capture.frames}  # novel views may come from any split
+    rows = [r for r in json.loads(a.poses.read_text())["frames"] if r.get("splats")]
+    views = {stem: load_frame_image(f, short_side) for stem, f in every.items()}
+    out = []
+    for r in rows:
+        stem = Path(r["name"]).stem
+        f = frames[stem]
+        g = gaussians(a.poses.parent / r["splats"])
+        img, K = views[stem]
+        t_err = float(np.linalg.norm(np.array(r["c2w"])[:3, 3] - f.c2w_44[:3, 3]))
+        # the nearest other photo of the capture looking the same way (within 45 degrees)
+        others = [s for s in every if s != stem and float(every[s].c2w_44[:3, 2] @ f.c2w_44[:3, 2]) > np.cos(np.pi / 4)]
+        row = {"photo": stem, "t_err": t_err, "n": int(g.means_N3.shape[0]),
+               "at_localized": score(g, np.array(r["c2w"]), img, K),
+               "at_truth": score(g, f.c2w_44, img, K, strip if not out else None)}
+        if others:
+            near = min(others, key=lambda s: np.linalg.norm(every[s].c2w_44[:3, 3] - f.c2w_44[:3, 3]))
+            baseline = float(np.linalg.norm(every[near].c2w_44[:3, 3] - f.c2w_44[:3, 3]))
+            row["novel"] = {"view": near, "baseline": baseline,
+                            **score(g, every[near].c2w_44, *views[near], strip if not out else None)}
+        out.append(row)
+    print("| photo | pose error | at localized pose (dB / SSIM) | at true pose | novel view (baseline): dB / SSIM / covered |")
+    print("|---|---|---|---|---|")
+    for o in out:
+        loc, tru, nov = o["at_localized"], o["at_truth"], o.get("novel")
+        novel = (f"{nov['view']} ({nov['baseline']:.2f}): {nov['psnr']:.1f} / {nov['ssim']:.3f} / {nov['covered']:.0%}"
+                 if nov else "none within 45 degrees")
+        print(f"| {o['photo']} | {o['t_err']:.3f} | {loc['psnr']:.1f} / {loc['ssim']:.3f} | {tru['psnr']:.1f} / "
+              f"{tru['ssim']:.3f} | {novel} |")
+    means = {k: {m: float(np.mean([o[k][m] for o in out if k in o])) for m in ("psnr", "ssim", "covered")}
+             for k in ("at_localized", "at_truth", "novel") if any(k in o for o in out)}
+    print("means:", json.dumps(means))
+    if a.strip and strip:
+        from PIL import Image
+
+        Image.fromarray((np.concatenate(strip, axis=1) * 255).round().astype(np.uint8)).save(a.strip)
+    if a.json:
+        a.json.write_text(json.dumps({"rows": out, "means": means}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
