@@ -196,7 +196,10 @@ def test_photo_splats_refuse_a_bad_head_and_a_folder_they_would_replace(tiny_map
     images = sorted((tiny_scene / "test" / "rgb").iterdir())[:1]
     out = tmp_path / "poses.json"
     r = _localize(tiny_map, images, out, "--splat-head", tiny_map)  # a map is not a head
-    assert r.returncode != 0 and "not a readable Gaussian head" in r.stderr and str(tiny_map) in r.stderr, r.stderr
+    assert r.returncode != 0 and "not a Gaussian head" in r.stderr and str(tiny_map) in r.stderr, r.stderr
+    (tmp_path / "cut.pt").write_bytes((tiny_splat_head / "gaussian_head.pt").read_bytes()[:5000])  # truncated
+    r = _localize(tiny_map, images, out, "--splat-head", tmp_path / "cut.pt")
+    assert r.returncode != 0 and "not a readable Gaussian head" in r.stderr and "cut.pt" in r.stderr, r.stderr
     r = _localize(tiny_map, images, out, "--splat-head", tmp_path / "nowhere")
     assert r.returncode != 0 and "no Gaussian head there" in r.stderr, r.stderr
     # the default folder would be replaced as a whole: one holding `mace splat`'s own files is refused, intact

@@ -29,9 +29,14 @@ def load_head(path: Path, channels: int | None = None) -> GaussianHead:
         raise MaceError(f"{file}: no Gaussian head there (give the folder `mace splat -o` wrote, or its {HEAD_FILE})")
     try:
         state = torch.load(file, map_location="cpu", weights_only=True)  # never unpickle code from a file
-        head = head_from_state_dict(state)
-    except Exception as e:  # corrupt, truncated, another kind of file, other layers
+    except Exception as e:  # corrupt, truncated, not a torch file
         raise MaceError(f"{file}: not a readable Gaussian head ({str(e).splitlines()[0][:160]})") from None
+    if not isinstance(state, dict) or "stem.weight" not in state:  # e.g. a .mace map
+        raise MaceError(f"{file}: not a Gaussian head (no head weights in it; `mace splat -o DIR` writes DIR/{HEAD_FILE})")
+    try:
+        head = head_from_state_dict(state)
+    except (RuntimeError, KeyError) as e:  # layers missing or of other shapes
+        raise MaceError(f"{file}: not a Gaussian head of this engine ({str(e).splitlines()[0][:160]})") from None
     if channels is not None and head.cfg.in_channels != channels:
         raise MaceError(f"{file}: the head takes {head.cfg.in_channels}-channel features, the map's encoder "
                         f"gives {channels}; train a head for this map's encoder with `mace splat`")
