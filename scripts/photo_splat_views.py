@@ -1,5 +1,6 @@
 """How the splats of new photos (``mace localize --splat-head``) hold up: each photo's splats rendered at its
-localized pose, at its ground-truth pose, and at the ground-truth pose of the nearest other photo of the
+localized pose (against the photo file with the K it was localized with), at its ground-truth pose (against
+the capture's frame: its K, undistorted), and at the ground-truth pose of the nearest other photo of the
 capture (either split) looking within 45 degrees of the same way (a novel view), each against that pose's
 photo; PSNR / SSIM over the whole frame and the share of pixels the splats cover (alpha > 0.5).
 
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 
 from export.io import read_splats
-from mace_engine.data import load_capture
+from mace_engine.data import Frame, load_capture
 from mace_engine.data.images import load_frame_image
 from mace_engine.model.mapfile import load_map
 from mace_engine.render import Gaussians, render
@@ -64,11 +65,15 @@ def main() -> None:
         f = frames[stem]
         g = gaussians(a.poses.parent / r["splats"])
         img, K = views[stem]
+        # at the localized pose, the photo as the engine saw it: the file with the K given to `mace localize`
+        # (no undistortion), which is what its pose and splats belong to
+        seen, K_seen = load_frame_image(Frame(r["name"], "test", Path(r["image"]), r["width"], r["height"],
+                                              np.array(r["K"]), np.eye(4)), short_side)
         t_err = float(np.linalg.norm(np.array(r["c2w"])[:3, 3] - f.c2w_44[:3, 3]))
         # the nearest other photo of the capture looking the same way (within 45 degrees)
         others = [s for s in every if s != stem and float(every[s].c2w_44[:3, 2] @ f.c2w_44[:3, 2]) > np.cos(np.pi / 4)]
         row = {"photo": stem, "t_err": t_err, "n": int(g.means_N3.shape[0]),
-               "at_localized": score(g, np.array(r["c2w"]), img, K),
+               "at_localized": score(g, np.array(r["c2w"]), seen, K_seen),
                "at_truth": score(g, f.c2w_44, img, K, strip if not out else None)}
         if others:
             near = min(others, key=lambda s: np.linalg.norm(every[s].c2w_44[:3, 3] - f.c2w_44[:3, 3]))
