@@ -109,6 +109,7 @@ def import_splats(s: "splats_mod.SplatSet", name: str, collection=None, density:
     obj["mace_splats"] = True
     obj["mace_sh_degree"] = s.sh_degree
     obj["mace_up"] = s.meta.get("up") or ""
+    obj["mace_unit"] = s.meta.get("unit") or ""  # so an export says the capture's unit as its file did
     if not native:
         mod = obj.modifiers.new("Splat Display", "NODES")
         mod.node_group = _display_group()
@@ -129,7 +130,8 @@ def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
     degree = int(obj.get("mace_sh_degree", 0))
     sh = [base[:, None, :3]] + [_get(mesh, f"radiance:sh_{i}", "FLOAT_VECTOR", 3)[:, None] for i in range((degree + 1) ** 2 - 1)]
     s = splats_mod.SplatSet(pos, _get(mesh, "rotation", "QUATERNION", 4), _get(mesh, "scale", "FLOAT_VECTOR", 3),
-                            base[:, 3], np.concatenate(sh, axis=1), {"up": obj.get("mace_up") or None})
+                            base[:, 3], np.concatenate(sh, axis=1),
+                            {k: obj.get(f"mace_{k}") for k in ("up", "unit") if obj.get(f"mace_{k}")})
     M = world_bpy.engine_matrix(obj)
     if not np.allclose(M, np.eye(4)):
         sc = np.cbrt(abs(np.linalg.det(M[:3, :3])))

@@ -152,7 +152,7 @@ sp = importlib.import_module(base + ".export.splats")
 cams_mod = importlib.import_module(base + ".export.cameras")
 s_y = s0.transformed(R)
 io.write_splats(work / "ydown.ply", sp.SplatSet(s_y.positions_N3, s_y.rotations_N4, s_y.scales_N3, s_y.opacities_N,
-                                                 s_y.sh_NK3, {"up": "-y"}))
+                                                 s_y.sh_NK3, {"up": "-y", "unit": "m"}))
 rec_y = cams_mod.CameraRecord("q_y.png", rec.K_33, rec.width, rec.height, T @ rec.c2w_44, inliers=50)
 (work / "poses_y.json").write_text(json.dumps({"up": "-y", "frames": [rec_y.to_dict()]}))
 assert bpy.ops.mace.import_splats(filepath=str(work / "ydown.ply")) == {"FINISHED"}
@@ -182,7 +182,7 @@ def exported_diff(tag: str) -> list[float]:
         if fmt == "glb":
             diffs.append(float(np.abs(cams2[0].c2w_44 - rec_y.c2w_44).max()))
         else:
-            diffs.append(0.0 if s2.meta.get("up") == "-y" else float("inf"))
+            diffs.append(0.0 if (s2.meta.get("up"), s2.meta.get("unit")) == ("-y", "m") else float("inf"))
     return diffs
 
 

@@ -213,7 +213,7 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert res["upright_pose_diff"] < 1e-5 and res["upright_camera_up_z"] > 0.99
     assert res["upright_splat_diff"] < 1e-5
     for key in ("upright_export", "upright_export_moved", "upright_off_export"):
-        assert max(res[key]) < 1e-4, (key, res[key])  # splats, camera pose, PLY up axis
+        assert max(res[key]) < 1e-4, (key, res[key])  # splats, camera pose, PLY up axis and unit
     assert res["upright_moved_pose_diff"] > 1.0  # moving the empty did move the capture in Blender
     late = res["upright_late_cameras"]  # imported after a script moved the empty: placed by where it is now
     assert len(late) == 2 and max(late) < 1e-4, late
