@@ -103,23 +103,13 @@ def add_cameras(records, collection_name: str, images: dict | None = None, up: s
     posed = [r.c2w_44 for r in records if r.localized]
     if up not in conventions.UP_AXES and posed:
         up = conventions.estimate_up(np.stack(posed))
-    existing = world_bpy.world_object()
-    world = world_bpy.ensure_world(up, upright) if posed else existing
-    coll = bpy.data.collections.new(collection_name)
     rejected = []
-    try:
+    with world_bpy.staged_collection(collection_name) as coll:
+        world = world_bpy.ensure_world(up, upright) if posed else world_bpy.world_object()
         for rec in records:
             if not rec.localized:
                 rejected.append(rec.name)
                 continue
             make_camera(rec, coll, (images or {}).get(rec.name), world)
-    except Exception:
-        for obj in list(coll.objects):
-            bpy.data.objects.remove(obj)
-        bpy.data.collections.remove(coll)
-        if world is not None and existing is None:
-            bpy.data.objects.remove(world)
-        raise
-    coll["mace_rejected"] = rejected
-    bpy.context.scene.collection.children.link(coll)
+        coll["mace_rejected"] = rejected
     return coll, rejected

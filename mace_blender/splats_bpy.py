@@ -146,19 +146,12 @@ def import_photo_splats(files: list[tuple[str, str]], collection_name: str = "MA
                         upright: bool = True) -> bpy.types.Collection | None:
     """Each localized photo's splats (``jobs.photo_splats``: name, file) as one object, "<photo> splats", in
     a new collection, linked to the scene only once every file is read (an unreadable one raises, naming it,
-    and adds nothing). None when there are none."""
+    and adds nothing: ``world_bpy.staged_collection``). None when there are none."""
     if not files:
         return None
-    coll = bpy.data.collections.new(collection_name)
-    try:
+    with world_bpy.staged_collection(collection_name) as coll:
         for name, path in files:
             s, _ = io.read_splats(path)
             obj = import_splats(s, f"{name} splats", collection=coll, upright=upright)
             obj["mace_photo"] = name  # the camera it was splatted from
-    except Exception:
-        for obj in list(coll.objects):
-            bpy.data.objects.remove(obj)
-        bpy.data.collections.remove(coll)
-        raise
-    bpy.context.scene.collection.children.link(coll)
     return coll

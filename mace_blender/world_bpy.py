@@ -14,6 +14,8 @@ it, keeping their engine-world transforms (off forgets where the empty had place
 """
 from __future__ import annotations
 
+import contextlib
+
 import bpy
 import numpy as np
 from mathutils import Matrix
@@ -107,3 +109,23 @@ def _parents(obj):
     while obj.parent is not None:
         obj = obj.parent
         yield obj
+
+
+@contextlib.contextmanager
+def staged_collection(name: str, scene=None):
+    """A new collection to fill, linked to the scene only once the block completes; on an error its objects,
+    itself and a MACE World made meanwhile are removed, so the scene is as it was."""
+    scene = scene or bpy.context.scene
+    existing = world_object(scene)
+    coll = bpy.data.collections.new(name)
+    try:
+        yield coll
+    except Exception:
+        for obj in list(coll.objects):
+            bpy.data.objects.remove(obj)
+        bpy.data.collections.remove(coll)
+        made = world_object(scene)
+        if made is not None and existing is None:
+            bpy.data.objects.remove(made)
+        raise
+    scene.collection.children.link(coll)

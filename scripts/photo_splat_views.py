@@ -23,13 +23,8 @@ from mace_engine.data import Frame, load_capture
 from mace_engine.data.images import load_frame_image
 from mace_engine.model.mapfile import load_map
 from mace_engine.render import Gaussians, render
+from mace_engine.splat.merge import from_splat_set
 from mace_engine.splat.metrics import psnr, ssim
-
-
-def gaussians(path: Path) -> Gaussians:
-    s, _ = read_splats(path)
-    return Gaussians(*(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
-                       for x in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3)))
 
 
 def score(g: Gaussians, c2w_44: np.ndarray, image_HW3: np.ndarray, K_33: np.ndarray, keep: list | None = None) -> dict:
@@ -63,7 +58,7 @@ def main() -> None:
     for r in rows:
         stem = Path(r["name"]).stem
         f = frames[stem]
-        g = gaussians(a.poses.parent / r["splats"])
+        g = from_splat_set(read_splats(a.poses.parent / r["splats"])[0])
         img, K = views[stem]
         # at the localized pose, the photo as the engine saw it: the file with the K given to `mace localize`
         # (no undistortion), which is what its pose and splats belong to

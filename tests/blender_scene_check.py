@@ -145,6 +145,14 @@ bpy.ops.wm.save_as_mainfile(filepath=str(work / "scene.blend"))
 # Blender under the MACE World empty, and exports stay in that y-down world, wherever the empty is moved.
 for o in list(bpy.data.objects):
     bpy.data.objects.remove(o)
+# a photo's splat file that cannot be read: nothing is added, not even the MACE World the first one made
+n_coll = len(bpy.data.collections)
+try:
+    splats_bpy.import_photo_splats([("a.png", str(work / "known.ply")), ("b.png", str(work / "missing.ply"))])
+    out["photo_splats_failure"] = "no error"
+except Exception as e:
+    out["photo_splats_failure"] = [str(work / "missing.ply") in str(e), len(bpy.data.objects),
+                                   len(bpy.data.collections) == n_coll]
 R = conv.z_up_rotation("-y").T  # Blender / tiny world (z up) -> the capture's (y down)
 T = np.eye(4)
 T[:3, :3] = R

@@ -193,6 +193,7 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert len(res["photo_splats"]) == res["localized"] >= 2, res["photo_splats"]
     assert all(n == 160 * 120 and parent == "MACE World" for _, n, parent in res["photo_splats"]), res["photo_splats"]
     assert res["export_with_photo_splats"] == 5000 + 160 * 120 * res["localized"]
+    assert res["photo_splats_failure"] == [True, 0, True], res["photo_splats_failure"]  # the scene as it was
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
     assert res["temp_output_removed"] and res["chosen_output_kept"]  # no mace-localize-* folder left in /tmp

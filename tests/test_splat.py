@@ -162,6 +162,7 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
 
     from mace_engine.data import Frame
     from mace_engine.data.images import load_frame_image
+    from mace_engine.splat.merge import from_splat_set
 
     images = sorted((tiny_scene / "test" / "rgb").iterdir())[:3]
     blank = tmp_path / "blank.png"
@@ -180,8 +181,7 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
         assert len(s) == 160 * 120 and s.meta == {"unit": "m", "up": "+z"}, (len(s), s.meta)
         frame = Frame(f["name"], "test", Path(f["image"]), f["width"], f["height"], np.array(f["K"]), np.eye(4))
         img, K = load_frame_image(frame, 120)
-        g = Gaussians(*(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
-                        for x in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3)))
+        g = from_splat_set(s)
         target = torch.as_tensor(img, dtype=torch.float32) / 255
         c2w = torch.as_tensor(np.array(f["c2w"]), dtype=torch.float32)
         at_pose = psnr(render(g, c2w, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)

@@ -57,6 +57,9 @@ class GaussianHead(nn.Module):
                 "quat": quat / quat.norm(dim=1, keepdim=True)}
 
 
+HEAD_FILE = "gaussian_head.pt"  # what ``mace splat -o DIR`` writes in DIR (the head's state_dict)
+
+
 def head_from_state_dict(state_dict: dict) -> GaussianHead:
     """A head with the architecture its weights imply (feature channels, width), loaded strictly: a
     ``gaussian_head.pt`` of ``mace splat`` describes itself."""

@@ -15,6 +15,12 @@ def to_splat_set(g: Gaussians, meta: dict | None = None) -> SplatSet:
                     g.opacities_N.detach().clamp(0, 1).numpy(), g.sh_NK3.detach().numpy(), dict(meta or {}))
 
 
+def from_splat_set(s: SplatSet) -> Gaussians:
+    """``to_splat_set``'s inverse: a splat file's arrays as float32 tensors (e.g. to render a file)."""
+    return Gaussians(*(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
+                       for x in (s.positions_N3, s.rotations_N4, s.scales_N3, s.opacities_N, s.sh_NK3)))
+
+
 def concat_gaussians(parts: list[Gaussians]) -> Gaussians:
     return Gaussians(*(torch.cat(x) for x in zip(*[(p.means_N3, p.quats_N4, p.scales_N3, p.opacities_N, p.sh_NK3)
                                                      for p in parts])))

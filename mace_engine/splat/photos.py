@@ -12,13 +12,10 @@ from export.splats import SplatSet
 from mace_engine.data import Frame
 from mace_engine.errors import MaceError
 from mace_engine.localize.localizer import Localizer
-from mace_engine.splat.head import GaussianHead, head_from_state_dict
+from mace_engine.splat.head import HEAD_FILE, GaussianHead, head_from_state_dict
 from mace_engine.splat.merge import to_splat_set
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import make_view
-
-HEAD_FILE = "gaussian_head.pt"  # what ``mace splat -o DIR`` writes in DIR
-
 
 def load_head(path: Path, channels: int | None = None) -> GaussianHead:
     """The head in ``path`` (a ``gaussian_head.pt``, or the ``mace splat`` folder holding one), checked to

@@ -18,7 +18,7 @@ from mace_engine.atomic import atomic_dir
 from mace_engine.data import Capture, Frame
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
-from mace_engine.splat.head import GaussianHead, GaussianHeadConfig
+from mace_engine.splat.head import HEAD_FILE, GaussianHead, GaussianHeadConfig
 from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set, voxel_size_m
 from mace_engine.splat.metrics import psnr, ssim
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
@@ -116,5 +116,5 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
                         "lpips": "unavailable (needs backbone weights; none can be downloaded here)"})
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1))
         (tmp / "history.json").write_text(json.dumps(history))
-        torch.save(head.state_dict(), tmp / "gaussian_head.pt")
+        torch.save(head.state_dict(), tmp / HEAD_FILE)
     return metrics

@@ -61,9 +61,8 @@ def make_view(localizer: Localizer, frame: Frame, c2w_44: np.ndarray | None = No
     whose points localized it)."""
     image, K = load_frame_image(frame, localizer.map.short_side)
     feats, pts_N3, routed, _ = localizer.predict(image)
-    if expert is None or expert == routed:
-        expert = routed
-    else:
+    expert = routed if expert is None else expert
+    if expert != routed:
         pts_N3 = localizer.expert_points(feats, expert)
     C, h, w = feats.shape
     c2w = torch.as_tensor(frame.c2w_44 if c2w_44 is None else c2w_44, dtype=torch.float32)
