@@ -1,12 +1,14 @@
 """Headless pipeline: localize photos -> cameras + splats in a Blender scene -> PLY / GLB / USD(Z) [+ .blend].
 
     blender -b -P export_scene.py -- --map scene.mace --images DIR --splats S.ply --out OUT \\
-        --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt] [--splat-head SPLAT_DIR]
+        --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt] \\
+        [--splat-head SPLAT_DIR [--photo-splats each]]
     python export_scene.py ...          (the same, where bpy is the installed module)
 
 Photos: the engine's types (.bmp .jpeg .jpg .png .tif .tiff .webp); without --focal / --intrinsics each
 photo's EXIF focal length gives K. --splat-head (the folder `mace splat` wrote) also turns each localized photo
-into Gaussian splats (one per pixel, at its localized pose), which join the scene and the exports. Uses the
+into Gaussian splats (one per pixel, at its localized pose), which join the scene and the exports: one object
+with the overlaps merged (``--photo-splats each``: one object per photo). Uses the
 add-on's own code paths (mace_blender, export/). The engine (torch) runs as a subprocess: --engine-python,
 else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
 The scene: run on Blender's startup file (no .blend opened), it starts empty (no default cube, light,
@@ -35,6 +37,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--splats", help="splat file to import (.ply .glb .gltf .usd[acz] .splat)")
     p.add_argument("--splat-head", help="also turn each localized photo into splats with this Gaussian head "
                                         "(`mace splat`'s output folder or gaussian_head.pt; with --map)")
+    p.add_argument("--photo-splats", choices=("merged", "each"), default="merged",
+                   help="with --splat-head: the photos' splats as one object with overlaps merged (merged.ply), or "
+                        "one object per photo (default: merged)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--formats", default="ply,glb,usdz", help="comma-separated: ply,glb,gltf,usda,usdc,usdz")
     p.add_argument("--up", default="auto", help="engine world up axis for glTF/USD (auto, +z, -y, ...)")
@@ -85,8 +90,9 @@ def run(args: argparse.Namespace) -> str:
         notes.append(f"{len(recs) - len(rejected)}/{len(recs)} photos localized")
         splatted = jobs.photo_splats(poses)
         if splatted:
-            splats_bpy.import_photo_splats(splatted, upright=args.upright)
-            notes.append(f"{len(splatted)} photos splatted")
+            merged = jobs.merged_photo_splats(poses) if args.photo_splats == "merged" else None
+            splats_bpy.import_photo_splats(splatted, upright=args.upright, merged=merged)
+            notes.append(f"{len(splatted)} photos splatted" + (" (merged)" if merged else ""))
     elif args.splat_head:
         raise SystemExit("--splat-head needs --map and --images (it splats the localized photos)")
     if args.splats:

@@ -77,6 +77,14 @@ def photo_splats(poses_json: str) -> list[tuple[str, str]]:
     return [(r["name"], str(base / r["splats"])) for r in frames if r.get("splats")]
 
 
+def merged_photo_splats(poses_json: str) -> str | None:
+    """The file holding every splatted photo's Gaussians with overlaps merged (``mace localize`` writes it
+    beside them); None when poses.json names none (no photo splatted, or an engine from before it)."""
+    data = json.loads(Path(poses_json).read_text())
+    rel = data.get("merged_splats") if isinstance(data, dict) else None
+    return str(Path(poses_json).parent / rel) if rel else None
+
+
 def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:
     """``mace info MAP --json`` in the background (``--cameras``: with the map's mapping cameras)."""
     return EngineJob(python, ["info", map_path, "--json", *(["--cameras"] if cameras else [])])

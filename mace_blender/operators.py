@@ -173,8 +173,9 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
         recs, images, up = jobs.read_localized(out)
         _, rejected = cameras_bpy.add_cameras(recs, "MACE queries", images, up=up, upright=props.upright)
         splatted = jobs.photo_splats(out)
+        merged = jobs.merged_photo_splats(out) if props.photo_splats == "MERGED" else None
         try:
-            splats_bpy.import_photo_splats(splatted, upright=props.upright)
+            splats_bpy.import_photo_splats(splatted, upright=props.upright, merged=merged)
         except (ValueError, OSError) as e:  # AssetError names the file; the cameras stay
             self.report({"ERROR"}, f"photo splats not imported: {e}")
         props.status = f"{len(recs) - len(rejected)} localized, {len(rejected)} rejected" + (
@@ -279,6 +280,12 @@ class MACE_SceneProps(bpy.types.PropertyGroup):
     splat_head: bpy.props.StringProperty(name="Splat head", subtype="FILE_PATH",
                                          description="also turn each localized photo into Gaussian splats with "
                                                      "this head (mace splat's gaussian_head.pt); empty: cameras only")
+    photo_splats: bpy.props.EnumProperty(
+        name="Photo splats", default="MERGED",
+        items=[("MERGED", "Merged", "one object holding every photo's splats, one Gaussian where photos overlap "
+                                    "(the engine's merged.ply: lighter to view and export)"),
+               ("EACH", "Each photo", "one object per photo, \"<photo> splats\", to hide or delete one by one")],
+        description="how the photos' splats come into the scene")
     running: bpy.props.BoolProperty(default=False)
     cancel_requested: bpy.props.BoolProperty(default=False)
     progress: bpy.props.FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")

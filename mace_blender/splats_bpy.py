@@ -142,16 +142,23 @@ def splats_from_object(obj: bpy.types.Object) -> "splats_mod.SplatSet":
     return s.checked(obj.name)
 
 
+MERGED_NAME = "Photo splats (merged)"
+
+
 def import_photo_splats(files: list[tuple[str, str]], collection_name: str = "MACE photo splats",
-                        upright: bool = True) -> bpy.types.Collection | None:
+                        upright: bool = True, merged: str | None = None) -> bpy.types.Collection | None:
     """Each localized photo's splats (``jobs.photo_splats``: name, file) as one object, "<photo> splats", in
-    a new collection, linked to the scene only once every file is read (an unreadable one raises, naming it,
-    and adds nothing: ``world_bpy.staged_collection``). None when there are none."""
+    a new collection; or, given ``merged`` (``jobs.merged_photo_splats``), that one file as one object,
+    "Photo splats (merged)", naming the photos in it. Linked to the scene only once every file is read (an
+    unreadable one raises, naming it, and adds nothing: ``world_bpy.staged_collection``). None when there
+    are none."""
     if not files:
         return None
+    parts = [(MERGED_NAME, merged, ", ".join(name for name, _ in files))] if merged else [
+        (f"{name} splats", path, name) for name, path in files]
     with world_bpy.staged_collection(collection_name) as coll:
-        for name, path in files:
+        for obj_name, path, photos in parts:
             s, _ = io.read_splats(path)
-            obj = import_splats(s, f"{name} splats", collection=coll, upright=upright)
-            obj["mace_photo"] = name  # the camera it was splatted from
+            obj = import_splats(s, obj_name, collection=coll, upright=upright)
+            obj["mace_photo"] = photos  # the camera(s) it was splatted from
     return coll

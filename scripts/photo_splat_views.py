@@ -16,26 +16,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
-
 from export.io import read_splats
 from mace_engine.data import Frame, load_capture
 from mace_engine.data.images import load_frame_image
 from mace_engine.model.mapfile import load_map
-from mace_engine.render import Gaussians, render
 from mace_engine.splat.merge import from_splat_set
-from mace_engine.splat.metrics import psnr, ssim
-
-
-def score(g: Gaussians, c2w_44: np.ndarray, image_HW3: np.ndarray, K_33: np.ndarray, keep: list | None = None) -> dict:
-    """PSNR / SSIM / coverage of ``g`` rendered at ``c2w_44`` against ``image_HW3``; ``keep`` gets the pair."""
-    H, W = image_HW3.shape[:2]
-    o = render(g, torch.as_tensor(c2w_44, dtype=torch.float32), torch.as_tensor(K_33, dtype=torch.float32), W, H)
-    target = torch.as_tensor(image_HW3, dtype=torch.float32) / 255
-    pred = o.image_HW3.clamp(0, 1)
-    if keep is not None:
-        keep += [target.numpy(), pred.numpy()]
-    return {"psnr": psnr(pred, target), "ssim": ssim(pred, target), "covered": float((o.alpha_HW > 0.5).float().mean())}
+from mace_engine.splat.photo_scores import render_score
 
 
 def main() -> None:
@@ -68,13 +54,13 @@ def main() -> None:
         # the nearest other photo of the capture looking the same way (within 45 degrees)
         others = [s for s in every if s != stem and float(every[s].c2w_44[:3, 2] @ f.c2w_44[:3, 2]) > np.cos(np.pi / 4)]
         row = {"photo": stem, "t_err": t_err, "n": int(g.means_N3.shape[0]),
-               "at_localized": score(g, np.array(r["c2w"]), seen, K_seen),
-               "at_truth": score(g, f.c2w_44, img, K, strip if not out else None)}
+               "at_localized": render_score(g, np.array(r["c2w"]), seen, K_seen),
+               "at_truth": render_score(g, f.c2w_44, img, K, strip if not out else None)}
         if others:
             near = min(others, key=lambda s: np.linalg.norm(every[s].c2w_44[:3, 3] - f.c2w_44[:3, 3]))
             baseline = float(np.linalg.norm(every[near].c2w_44[:3, 3] - f.c2w_44[:3, 3]))
             row["novel"] = {"view": near, "baseline": baseline,
-                            **score(g, every[near].c2w_44, *views[near], strip if not out else None)}
+                            **render_score(g, every[near].c2w_44, *views[near], strip if not out else None)}
         out.append(row)
     print("| photo | pose error | at localized pose (dB / SSIM) | at true pose | novel view (baseline): dB / SSIM / covered |")
     print("|---|---|---|---|---|")

@@ -86,6 +86,19 @@ out["photo_splats"] = sorted((o.get("mace_photo"), len(splats_bpy.splats_from_ob
                              for o in photo_coll.objects)
 assert bpy.ops.mace.export(filepath=str(work / "with_photos.ply")) == {"FINISHED"}
 out["export_with_photo_splats"] = len(io.read_splats(work / "with_photos.ply")[0])
+# the panel's default, Merged: one object from the engine's merged.ply instead of one per photo
+merged_path = jobs.merged_photo_splats(poses)
+for o in list(photo_coll.objects):
+    bpy.data.objects.remove(o)
+bpy.data.collections.remove(photo_coll)
+merged_coll = splats_bpy.import_photo_splats(jobs.photo_splats(poses), merged=merged_path)
+out["photo_splats_merged"] = [(o.name, o.get("mace_photo"), len(splats_bpy.splats_from_object(o)), o.parent.name)
+                              for o in merged_coll.objects]
+out["merged_file_gaussians"] = [Path(merged_path).name, len(io.read_splats(merged_path)[0]),
+                                json.loads(Path(poses).read_text())["merged_gaussians"]]
+assert bpy.ops.mace.export(filepath=str(work / "with_merged.ply")) == {"FINISHED"}
+out["export_with_merged_splats"] = len(io.read_splats(work / "with_merged.ply")[0])
+out["photo_splats_default"] = bpy.context.scene.mace.photo_splats
 jobs.discard_output(poses)
 out["temp_output_removed"] = not Path(poses).parent.exists()
 kept = work / "kept" / "poses.json"

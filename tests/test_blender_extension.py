@@ -193,6 +193,12 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert len(res["photo_splats"]) == res["localized"] >= 2, res["photo_splats"]
     assert all(n == 160 * 120 and parent == "MACE World" for _, n, parent in res["photo_splats"]), res["photo_splats"]
     assert res["export_with_photo_splats"] == 5000 + 160 * 120 * res["localized"]
+    # Merged (the default): one object, the photos' overlaps merged, as the engine wrote merged.ply
+    [(name, photos, n_merged, parent)] = res["photo_splats_merged"]
+    assert name == "Photo splats (merged)" and parent == "MACE World" and res["photo_splats_default"] == "MERGED"
+    assert photos == ", ".join(p for p, _, _ in res["photo_splats"]), photos
+    assert res["merged_file_gaussians"] == ["merged.ply", n_merged, n_merged] and n_merged < 160 * 120 * res["localized"]
+    assert res["export_with_merged_splats"] == 5000 + n_merged
     assert res["photo_splats_failure"] == [True, 0, True], res["photo_splats_failure"]  # the scene as it was
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
@@ -255,10 +261,12 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
     poses = json.loads((out / "poses.json").read_text())["frames"]
     assert sorted(Path(f["image"]).name for f in poses) == sorted(p.name for p in (work / "photos").iterdir())
     n_loc = sum(f["localized"] for f in poses)
-    assert f"{n_loc} photos splatted" in r.stdout and all(("splats" in f) == f["localized"] for f in poses)
-    for fmt in ("ply", "glb", "usdz"):  # the known splats and each localized photo's 160 x 120
+    assert f"{n_loc} photos splatted (merged)" in r.stdout and all(("splats" in f) == f["localized"] for f in poses)
+    n_merged = json.loads((out / "poses.json").read_text())["merged_gaussians"]
+    assert 160 * 120 <= n_merged < 160 * 120 * n_loc
+    for fmt in ("ply", "glb", "usdz"):  # the known splats and the localized photos' merged splats
         s, cams = read_splats(out / f"scene.{fmt}")
-        assert len(s) == 5000 + 160 * 120 * n_loc and (fmt == "ply" or len(cams) == n_loc)
+        assert len(s) == 5000 + n_merged and (fmt == "ply" or len(cams) == n_loc)
     assert (out / "scene.blend").stat().st_size > 10_000
     # the .blend: the capture under its MACE World, and nothing of Blender's startup scene (cube, light, camera)
     probe = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); print('@@' + json.dumps("
@@ -270,8 +278,8 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
                                                        "MACE World"] in objs, objs
     cams = [o for o in objs if o[1] == "CAMERA"]
     assert len(cams) == n_loc and all(o[2] == "MACE World" for o in cams), objs
-    photo = [o for o in objs if o[0].endswith(" splats")]
-    assert len(photo) == n_loc and all(o[2] == "MACE World" for o in photo) and len(objs) == 2 * n_loc + 2, objs
+    assert ["Photo splats (merged)", "POINTCLOUD" if _at_least(blender, 5, 3) else "MESH", "MACE World"] in objs
+    assert len(objs) == n_loc + 3, objs
     # neither --focal nor --intrinsics: each photo's EXIF; these have none, and the engine's error comes through
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
                           str(work / "photos"), "--out", str(tmp_path / "x")], capture_output=True, text=True,

@@ -31,13 +31,14 @@ def test_report_shows_the_tables_figures_and_paired_comparison(tmp_path):
                  "paired": paired_rows(frames)}
     view = {"psnr": 31.2, "ssim": 0.91, "n": 4}
     result = {"preset": "tiny", "localization": loc_table["rows"],
-              "splat": {"input_view": view, "heldout_view": None, "steps": 50, "train_s": 60.0, "n_gaussians": 1234,
+              "splat": {"input_view": view, "heldout_view": None, "merged_input_view": {**view, "psnr": 17.5}, "steps": 50, "train_s": 60.0, "n_gaussians": 1234,
                         "lpips": None},
               "splat_baseline": None, "assets": {"ply": {"path": str(out / "assets" / "scene.ply"), "mb": 1.5}},
               "blend": {"ok": True, "message": ["scene.blend: 3 cameras"]}, "timings": {"total_s": 100.0}}
     write_report(out, result, loc_table, _capture(tmp_path))
     md = (out / "report.md").read_text()
     assert md.startswith("# MACE demo: synthetic `tiny` scene") and "4 mapping frames, 3 query frames (160x120)" in md
+    assert "- input views: PSNR 31.20 dB" in md and "(merged.ply, every view's Gaussians) at input views: PSNR 17.50 dB" in md
     assert "| " + " | ".join(COLUMNS) + " |" in md
     assert "- ACE: 2 of 3 localized" in md and "- MACE: 3 of 3 localized" in md
     # MACE against ACE: both localize 2, only MACE 1; on the shared two MACE is closer once (2.5 vs 3.0)

@@ -112,6 +112,10 @@ def test_splat_cli_writes_everything(tiny_splat_head):
     m = json.loads((out / "metrics.json").read_text())
     assert {"input_view", "heldout_view", "train_s", "n_gaussians"} <= set(m)
     assert m["input_view"]["psnr"] > 15 and 0 < m["heldout_view"]["ssim"] <= 1
+    # merged.ply itself, what a viewer shows: each view also holds the other views' Gaussians, so it is below
+    # the views' own splats at their own poses
+    assert m["merged_input_view"]["n"] == m["merged_heldout_view"]["n"] == 2
+    assert 5 < m["merged_input_view"]["psnr"] < m["input_view"]["psnr"], m
     merged, _ = read_splats(out / "merged.ply")
     assert len(merged) == m["n_gaussians"] > 1000
     assert merged.meta["up"] == "+z", merged.meta  # so a glTF / USD export of it stands upright
@@ -167,13 +171,17 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
     images = sorted((tiny_scene / "test" / "rgb").iterdir())[:3]
     blank = tmp_path / "blank.png"
     Image.new("RGB", Image.open(images[0]).size, (128, 128, 128)).save(blank)
+    (tmp_path / "merged.png").write_bytes(images[1].read_bytes())  # a photo named like the merged file
     out = tmp_path / "out" / "poses.json"
-    r = _localize(tiny_map, [*images, blank], out, "--splat-head", tiny_splat_head / "gaussian_head.pt")
+    r = _localize(tiny_map, [*images, tmp_path / "merged.png", blank], out, "--splat-head",
+                  tiny_splat_head / "gaussian_head.pt")
     assert r.returncode == 0, r.stderr[-3000:]
-    frames = json.loads(out.read_text())["frames"]
+    poses = json.loads(out.read_text())
+    frames = poses["frames"]
     assert [f["localized"] for f in frames][-1] is False and "splats" not in frames[-1]
     assert all(("splats" in f) == f["localized"] for f in frames) and sum(f["localized"] for f in frames) >= 2
-    for f in frames[:-1]:
+    assert frames[3]["localized"] and frames[3]["splats"] == "poses_splats/merged_2.ply", frames[3]
+    for f in frames[:-2]:
         if not f["localized"]:
             continue
         assert f["splats"] == f"poses_splats/{Path(f['name']).stem}.ply"
@@ -189,6 +197,41 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
         moved[:3, 3] += 2.0 * c2w[:3, 0]  # 2 m to the camera's right
         off_pose = psnr(render(g, moved, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)
         assert at_pose > 30 and at_pose > off_pose + 10, (f["name"], at_pose, off_pose)
+    # merged.ply: every photo's splats, one per voxel, as one merge of them all would give (read one at a time)
+    from mace_engine.splat.merge import merge_views
+
+    assert poses["merged_splats"] == "poses_splats/merged.ply" and poses["merge_voxel"] > 0
+    merged, _ = read_splats(out.parent / poses["merged_splats"])
+    parts = [from_splat_set(read_splats(out.parent / f["splats"])[0]) for f in frames if "splats" in f]
+    once = merge_views(parts, poses["merge_voxel"])
+    assert len(merged) == poses["merged_gaussians"] == len(once.opacities_N) < sum(len(p.opacities_N) for p in parts)
+    assert np.array_equal(merged.positions_N3, once.means_N3.numpy()) and merged.meta == {"unit": "m", "up": "+z"}
+    # the photo copied under another name lands on the same Gaussians: the merge keeps one of each pair
+    assert len(merged) <= sum(len(p.opacities_N) for p in parts) - len(parts[1].opacities_N) * 0.9
+    assert sorted(p.name for p in (out.parent / "poses_splats").iterdir()) == sorted(
+        [Path(f["splats"]).name for f in frames if "splats" in f] + ["merged.ply"])
+
+
+def test_eval_scores_the_photo_splats(tiny_map, tiny_scene, tiny_splat_head, tmp_path):
+    """``mace eval --splat-head``: each localized frame's splats at its localized and its true pose, and every
+    frame held out, drawn from its two nearest other localized frames' merged splats (never its own)."""
+    out = tmp_path / "ev.json"
+    r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "eval", str(tiny_map), str(tiny_scene),
+                        "--splat-head", str(tiny_splat_head), "--json", str(out)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "photo splats: at localized pose" in r.stdout, r.stdout
+    result = json.loads(out.read_text())
+    ps, localized = result["photo_splats"], {f["name"] for f in result["frames"] if f["localized"]}
+    s = ps["summary"]
+    assert s["at_localized_pose"]["n"] == s["at_true_pose"]["n"] == len(localized) >= 2
+    assert s["held_out"]["n"] == len(result["frames"])
+    assert s["at_localized_pose"]["psnr"] > 30 and s["at_localized_pose"]["covered"] > 0.99
+    assert s["held_out"]["psnr"] < s["at_localized_pose"]["psnr"] - 10  # its own splats would give it back
+    for f in ps["frames"]:
+        assert ("at_true_pose" in f) == (f["name"] in localized)
+        assert len(f["held_out"]["from"]) == 2 and f["name"] not in f["held_out"]["from"]
+        assert set(f["held_out"]["from"]) <= localized
 
 
 def test_photo_splats_refuse_a_bad_head_and_a_folder_they_would_replace(tiny_map, tiny_scene, tiny_splat_head,

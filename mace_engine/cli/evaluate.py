@@ -15,6 +15,8 @@ from mace_engine.localize.pnp import PnPConfig
 from mace_engine.localize.refine import RefineConfig
 from mace_engine.model.mapfile import load_map
 from mace_engine.precision import PRECISIONS, bf16_from_precision
+from mace_engine.splat.photo_scores import score_photo_splats
+from mace_engine.splat.photos import load_head
 
 
 def add_pnp_options(p: argparse.ArgumentParser) -> None:
@@ -58,6 +60,10 @@ def register(sub) -> None:
     p.add_argument("--split", default="test", choices=("train", "test"))
     p.add_argument("--json", type=Path, default=None, help="write summary + per-frame results here")
     p.add_argument("--poses", type=Path, default=None, help="write ACE-style pose lines here")
+    p.add_argument("--splat-head", type=Path, metavar="HEAD",
+                   help="also score the split's photo splats (as `mace localize --splat-head` makes them) with this "
+                        "Gaussian head: at each localized pose, at the true pose, and held out (a frame drawn from "
+                        "its nearest other photos' merged splats); in the JSON under photo_splats")
     add_pnp_options(p)
     add_read_options(p)
     p.set_defaults(func=run)
@@ -74,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
           f"25cm/2deg {s['pct_25cm_2deg']:.1f}%, latency median {s['latency_ms_median']:.0f} ms "
           f"(p90 {s['latency_ms_p90']:.0f}); before the not-localized guard: median {s['median_t_cm_unguarded']:.1f} "
           f"{unit} / {s['median_r_deg_unguarded']:.2f} deg")
+    if args.splat_head:
+        result["photo_splats"] = score_photo_splats(load_head(args.splat_head, loc.encoder.channels), loc, capture,
+                                                    args.split, result["frames"])
+        print("photo splats: " + "; ".join(f"{k.replace('_', ' ')} {v['psnr']:.2f} dB / SSIM {v['ssim']:.3f} (n={v['n']})"
+                                           for k, v in result["photo_splats"]["summary"].items() if v))
     if args.json:
         with atomic_file(args.json, "w") as f:
             json.dump(result, f, indent=1)

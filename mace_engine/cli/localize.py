@@ -19,7 +19,7 @@ from mace_engine.data.images import image_size, load_frame_image
 from mace_engine.data.readers.textfiles import read_matrix
 from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
-from mace_engine.splat.photos import load_head, photo_splats
+from mace_engine.splat.photos import MERGED_FILE, load_head, merge_photo_files, photo_splats
 
 
 def register(sub) -> None:
@@ -36,8 +36,11 @@ def register(sub) -> None:
                    help="also turn each localized photo into Gaussian splats (one per pixel, at its localized pose) "
                         "with the head `mace splat` trained: its output folder or gaussian_head.pt")
     p.add_argument("--splat-dir", type=Path, metavar="DIR",
-                   help="where those PLYs go, one per photo (default: OUT's name + _splats beside it, e.g. "
-                        "poses_splats/); replaced as a whole")
+                   help="where those PLYs go, one per photo plus merged.ply, all of them with overlaps merged "
+                        "(default: OUT's name + _splats beside it, e.g. poses_splats/); replaced as a whole")
+    p.add_argument("--merge-voxel-px", type=float, default=1.0, metavar="PX",
+                   help="merged.ply keeps one Gaussian per voxel this many pixel widths wide at the photos' "
+                        "median depth (as `mace splat` merges its views)")
     add_pnp_options(p)
     p.set_defaults(func=run)
 
@@ -76,25 +79,51 @@ def run(args: argparse.Namespace) -> int:
     loc = localizer_from_args(args)
     head = load_head(args.splat_head, loc.encoder.channels) if args.splat_head else None
     splat_dir = splat_dir_for(args) if head is not None else None
+    if head is not None and args.merge_voxel_px <= 0:
+        raise MaceError(f"--merge-voxel-px must be positive, got {args.merge_voxel_px}")
+    merged = {}
     with contextlib.ExitStack() as stack:  # the PLYs' folder replaces the old one only once every photo is done
         tmp = stack.enter_context(atomic_dir(splat_dir)) if splat_dir is not None else None
-        rows = localize_all(loc, args, head, tmp, splat_dir)
+        rows, footprints = localize_all(loc, args, head, tmp, splat_dir)
+        if footprints:
+            merged = write_merged(tmp, splat_dir, rows, footprints, splat_meta(loc), args)
     with atomic_file(args.out, "w") as f:
         json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
                                  "K in OpenCV pixel convention at the image file's resolution",
                    "up": loc.map.up,  # the map's world up axis: Blender stands the cameras upright by it
-                   "frames": rows}, f, indent=1)
+                   **merged, "frames": rows}, f, indent=1)
     n_ok = sum(r["localized"] for r in rows)
-    n_splat = sum("splats" in r for r in rows)
-    print(f"{n_ok}/{len(rows)} localized; wrote {args.out}" + (f" and {n_splat} photo splats in {splat_dir}" if head else ""))
+    said = f"{n_ok}/{len(rows)} localized; wrote {args.out}"
+    if head is not None:
+        said += f" and {sum('splats' in r for r in rows)} photo splats in {splat_dir}"
+        said += f" ({merged['merged_gaussians']} Gaussians in {MERGED_FILE})" if merged else ""
+    print(said)
     return 0
 
 
-def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_dir: Path | None) -> list[dict]:
+def splat_meta(loc) -> dict:
+    """What the photos' splat files record of the map's world: its unit and up axis (where known)."""
+    return {k: v for k, v in {"unit": loc.map.scene.get("unit"), "up": loc.map.up}.items() if v}
+
+
+def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], footprints: list[float], meta: dict,
+                 args: argparse.Namespace) -> dict:
+    """merged.ply from the photos' PLYs just written to ``tmp``; the poses.json keys that name it."""
+    voxel = args.merge_voxel_px * float(np.median(footprints))
+    files = [tmp / Path(r["splats"]).name for r in rows if "splats" in r]
+    s = merge_photo_files(files, voxel, meta)
+    write_splats(tmp / MERGED_FILE, s)
+    rel = os.path.relpath(splat_dir / MERGED_FILE, args.out.parent).replace(os.sep, "/")
+    return {"merged_splats": rel, "merged_gaussians": len(s.opacities_N), "merge_voxel": voxel}
+
+
+def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
+                 splat_dir: Path | None) -> tuple[list[dict], list[float]]:
     """One poses.json row per photo; with a head, each localized photo's splats written into ``tmp`` (the
-    folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder."""
-    meta = {k: v for k, v in {"unit": loc.map.scene.get("unit"), "up": loc.map.up}.items() if v}
-    rows, used = [], set()
+    folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder, and each one's
+    pixel width at its median depth (world units)."""
+    meta = splat_meta(loc)
+    rows, footprints, used = [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
     with Progress("localize", len(args.images)) as bar:
         for i, path in enumerate(args.images):
             K, w, h = intrinsics_for(path, args)
@@ -105,12 +134,14 @@ def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_di
                    **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
             if head is not None and res.pnp.localized:
                 name = unique_name(path.stem, used)
-                write_splats(tmp / f"{name}.ply", photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta))
+                splats, footprint = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta)
+                write_splats(tmp / f"{name}.ply", splats)
+                footprints.append(footprint)
                 row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)
-    return rows
+    return rows, footprints
 
 
 def unique_name(stem: str, used: set[str]) -> str:

@@ -34,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
                    eval_views=args.eval_views)
     m = run_splat(localizer_from_args(args), capture, args.out, job)
     print(f"wrote {args.out}: {m['n_gaussians']} merged Gaussians; {m['steps']} steps in {m['train_s']:.0f} s; "
-          f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}")
+          f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}; merged.ply at input "
+          f"views {_fmt(m['merged_input_view'])}, at held-out views {_fmt(m['merged_heldout_view'])}")
     return 0
 
 

@@ -8,14 +8,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from export.io import read_splats
 from export.splats import SplatSet
 from mace_engine.data import Frame
 from mace_engine.errors import MaceError
 from mace_engine.localize.localizer import Localizer
+from mace_engine.progress import Progress
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, head_from_state_dict
-from mace_engine.splat.merge import to_splat_set
+from mace_engine.splat.merge import from_splat_set, merge_views, to_splat_set
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import make_view
+
+MERGED_FILE = "merged.ply"  # beside the photos' own PLYs: all of them, one Gaussian per voxel
+
 
 def load_head(path: Path, channels: int | None = None) -> GaussianHead:
     """The head in ``path`` (a ``gaussian_head.pt``, or the ``mace splat`` folder holding one), checked to
@@ -42,10 +47,28 @@ def load_head(path: Path, channels: int | None = None) -> GaussianHead:
 
 @torch.no_grad()
 def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44: np.ndarray, expert: int,
-                 meta: dict | None = None) -> SplatSet:
+                 meta: dict | None = None) -> tuple[SplatSet, float]:
     """One Gaussian per working-resolution pixel of ``frame``'s photo: centres on each pixel's ray at the
     depth of ``expert``'s scene coordinates, seen from ``c2w_44`` (camera-to-world, OpenCV axes, the pose
     that localized it); appearance and shape from the head. World frame of the map; ``meta`` goes into the
-    file (unit, up)."""
+    file (unit, up). Also the width of one pixel at the photo's median depth (world units), which scales
+    the voxel ``merge_photo_files`` merges by."""
     view = make_view(localizer, frame, c2w_44, expert=expert)
-    return to_splat_set(view_gaussians(head, view), meta)
+    return to_splat_set(view_gaussians(head, view), meta), view.pixel_width()
+
+
+@torch.no_grad()
+def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None) -> SplatSet:
+    """The photos' splat files as one set: near-transparent Gaussians dropped, then one Gaussian per
+    ``voxel``-wide cube (world units), the most opaque, earlier files winning ties (``merge_views``). Read
+    and merged one file at a time, so memory holds the merged set and one photo, not every photo; the
+    result is the same as merging them all at once (a voxel keeps its maximum, whatever the grouping)."""
+    merged = None
+    with Progress("merge photo splats", len(files)) as bar:
+        for i, f in enumerate(files):
+            g = from_splat_set(read_splats(f)[0])
+            merged = merge_views([g] if merged is None else [merged, g], voxel)
+            bar.update_to(i + 1)
+    if merged is None:
+        raise ValueError("no photo splats to merge")
+    return to_splat_set(merged, meta)

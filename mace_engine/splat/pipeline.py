@@ -16,13 +16,16 @@ from PIL import Image
 from export.io import write_splats
 from mace_engine.atomic import atomic_dir
 from mace_engine.data import Capture, Frame
+from mace_engine.data.images import load_frame_image
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
+from mace_engine.render import Gaussians
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, GaussianHeadConfig
 from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set, voxel_size_m
 from mace_engine.splat.metrics import psnr, ssim
+from mace_engine.splat.photo_scores import render_score
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
-from mace_engine.splat.views import SplatView, make_view
+from mace_engine.splat.views import SplatView, make_view, nearest_poses
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +38,7 @@ class SplatJob:
     nearest: int = 2
     write_views: int = 4  # per-view PLYs written
     voxel_px: float = 1.0
+    merged_eval_views: int = 4  # at most this many of those also score merged.ply (large: slow to render)
 
 
 def evenly(items: list, n: int) -> list:
@@ -44,11 +48,8 @@ def evenly(items: list, n: int) -> list:
 
 
 def nearest_views(frame: Frame, views: list[SplatView], k: int) -> list[int]:
-    """Mapping views closest in position, with viewing direction as a tie-break (1 m per 90 degrees)."""
-    c = frame.c2w_44[:3, 3]
-    f = frame.c2w_44[:3, 2]
-    cost = [np.linalg.norm(v.c2w_44[:3, 3].numpy() - c) + (1 - float(v.c2w_44[:3, 2].numpy() @ f)) for v in views]
-    return list(np.argsort(cost)[:k])
+    """Mapping views closest in position, with viewing direction as a tie-break (``nearest_poses``)."""
+    return nearest_poses(frame.c2w_44, [v.c2w_44.numpy() for v in views], k)
 
 
 def strip(photo_HW3: torch.Tensor, render_HW3: torch.Tensor) -> Image.Image:
@@ -77,8 +78,30 @@ def score(head: GaussianHead, views: list[SplatView], localizer: Localizer, capt
         scores["heldout_view"].append((psnr(o.image_HW3, target), ssim(o.image_HW3, target)))
         if i == 0:
             strip(target, o.image_HW3).save(out / "heldout_view.png")
-    return {k: ({"psnr": float(np.mean([a for a, _ in v])), "ssim": float(np.mean([b for _, b in v])), "n": len(v)}
-                if v else None) for k, v in scores.items()}
+    return {k: mean_scores(v) for k, v in scores.items()}
+
+
+def mean_scores(pairs: list[tuple[float, float]]) -> dict | None:
+    """Mean PSNR and SSIM of (psnr, ssim) pairs, with their count; None for none."""
+    if not pairs:
+        return None
+    return {"psnr": float(np.mean([a for a, _ in pairs])), "ssim": float(np.mean([b for _, b in pairs])), "n": len(pairs)}
+
+
+@torch.no_grad()
+def score_merged(merged: Gaussians, views: list[SplatView], localizer: Localizer, capture: Capture, n: int) -> dict:
+    """What a viewer of merged.ply sees: the merged set (every view's Gaussians, one per voxel) rendered at
+    ``n`` input views and ``n`` held-out frames, at their ground-truth poses. Unlike the per-view scores, each
+    view here also shows the other views' Gaussians, wherever their depths put them."""
+    inputs = []
+    for v in evenly(views, n):
+        pred, target = render_view(merged, v).image_HW3, v.image_3HW.permute(1, 2, 0)
+        inputs.append((psnr(pred, target), ssim(pred, target)))
+    held = []
+    for f in evenly(capture.split("test"), n):
+        h = render_score(merged, f.c2w_44, *load_frame_image(f, localizer.map.short_side))
+        held.append((h["psnr"], h["ssim"]))
+    return {"merged_input_view": mean_scores(inputs), "merged_heldout_view": mean_scores(held)}
 
 
 def mapping_views(localizer: Localizer, capture: Capture, max_views: int) -> list[SplatView]:
@@ -110,6 +133,7 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
         voxel = voxel_size_m(views, job.voxel_px)
         merged = merge_views(parts, voxel)
         write_splats(tmp / "merged.ply", to_splat_set(merged, meta))
+        metrics.update(score_merged(merged, views, localizer, capture, min(job.eval_views, job.merged_eval_views)))
         metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
                         "n_gaussians": len(merged.opacities_N), "n_gaussians_per_view": int(parts[0].opacities_N.numel()),
                         "views": len(views), "voxel_m": voxel, "total_s": time.perf_counter() - t_start,

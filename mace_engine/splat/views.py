@@ -33,6 +33,10 @@ class SplatView:
     def size(self) -> tuple[int, int]:
         return self.image_3HW.shape[2], self.image_3HW.shape[1]
 
+    def pixel_width(self) -> float:
+        """Width of one pixel at the view's median depth, in world units (scales a merge voxel)."""
+        return float(self.depth_HW.median()) / float(self.K_33[0, 0])
+
     def centres_N3(self) -> torch.Tensor:
         """Each pixel back-projected along its own ray to ``depth_HW`` (world frame), row-major."""
         W, H = self.size
@@ -40,6 +44,14 @@ class SplatView:
         rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(self.K_33).T
         cam = rays * self.depth_HW.reshape(-1, 1)
         return cam @ self.c2w_44[:3, :3].T + self.c2w_44[:3, 3]
+
+
+def nearest_poses(c2w_44: np.ndarray, others_c2w: list[np.ndarray], k: int) -> list[int]:
+    """Indices of the ``k`` poses of ``others_c2w`` (camera-to-world) closest to ``c2w_44`` in position, with
+    viewing direction as a tie-break (1 world unit per 90 degrees between the optical axes)."""
+    c, f = c2w_44[:3, 3], c2w_44[:3, 2]
+    cost = [np.linalg.norm(o[:3, 3] - c) + (1 - float(o[:3, 2] @ f)) for o in others_c2w]
+    return [int(i) for i in np.argsort(cost, kind="stable")[:k]]
 
 
 def upsample_depth(logdepth_1hw: torch.Tensor, H: int, W: int, cell_offset_px: float) -> torch.Tensor:
