@@ -212,6 +212,31 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
         [Path(f["splats"]).name for f in frames if "splats" in f] + ["merged.ply"])
 
 
+def test_photo_splat_files_merge_in_chunks_as_all_at_once(tmp_path):
+    """``merge_photo_files`` merges a chunk of files at a time into the set so far; whatever the chunk (one
+    file, several, all), the result is one merge of every file at once, and overlapping files lose Gaussians."""
+    from export.io import write_splats
+    from export.splats import SplatSet
+    from mace_engine.splat.merge import from_splat_set, merge_views
+    from mace_engine.splat.photos import merge_photo_files
+
+    rng = np.random.default_rng(0)
+    files = []
+    for i in range(5):
+        n = 3000
+        q = rng.normal(size=(n, 4))
+        s = SplatSet(rng.uniform(0, 1, (n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True),
+                     rng.uniform(0.01, 0.02, (n, 3)), rng.uniform(0, 1, n), rng.normal(size=(n, 1, 3)), {})
+        files.append(tmp_path / f"{i}.ply")
+        write_splats(files[-1], s)
+    once = merge_views([from_splat_set(read_splats(f)[0]) for f in files], 0.05)
+    assert len(once.opacities_N) < 0.95 * 5 * 3000 * 0.95  # opacity < 0.05 dropped, then shared voxels
+    for chunk in (1, 3000, 7000, 10 ** 9):
+        m = merge_photo_files(files, 0.05, {"unit": "m"}, chunk=chunk)
+        assert np.array_equal(m.positions_N3, once.means_N3.numpy()) and m.meta == {"unit": "m"}, chunk
+        assert np.array_equal(m.sh_NK3, once.sh_NK3.numpy()), chunk
+
+
 def test_eval_scores_the_photo_splats(tiny_map, tiny_scene, tiny_splat_head, tmp_path):
     """``mace eval --splat-head``: each localized frame's splats at its localized and its true pose, and every
     frame held out, drawn from its two nearest other localized frames' merged splats (never its own)."""

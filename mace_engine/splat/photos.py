@@ -58,16 +58,22 @@ def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44:
 
 
 @torch.no_grad()
-def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None) -> SplatSet:
+def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None,
+                      chunk: int = 4_000_000) -> SplatSet:
     """The photos' splat files as one set: near-transparent Gaussians dropped, then one Gaussian per
-    ``voxel``-wide cube (world units), the most opaque, earlier files winning ties (``merge_views``). Read
-    and merged one file at a time, so memory holds the merged set and one photo, not every photo; the
-    result is the same as merging them all at once (a voxel keeps its maximum, whatever the grouping)."""
-    merged = None
+    ``voxel``-wide cube (world units), the most opaque, earlier files winning ties (``merge_views``). Files
+    are read until about ``chunk`` Gaussians wait, which are then merged into the set so far, so memory holds
+    the merged set and one chunk, not every photo, and each merge sorts the set once a chunk, not once a
+    photo. The result is the same as merging them all at once (a voxel keeps its maximum, whatever the
+    grouping)."""
+    merged, pending, n_pending = None, [], 0
     with Progress("merge photo splats", len(files)) as bar:
         for i, f in enumerate(files):
-            g = from_splat_set(read_splats(f)[0])
-            merged = merge_views([g] if merged is None else [merged, g], voxel)
+            pending.append(from_splat_set(read_splats(f)[0]))
+            n_pending += len(pending[-1].opacities_N)
+            if n_pending >= chunk or i == len(files) - 1:
+                merged = merge_views(([] if merged is None else [merged]) + pending, voxel)
+                pending, n_pending = [], 0
             bar.update_to(i + 1)
     if merged is None:
         raise ValueError("no photo splats to merge")
