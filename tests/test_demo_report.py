@@ -50,3 +50,17 @@ def test_report_shows_the_tables_figures_and_paired_comparison(tmp_path):
     page = (out / "report.html").read_text()
     assert page.count("<table>") == 2 and '<img alt="error CDF" src="error_cdf.png"' in page
     assert "<td>MACE</td><td>ACE</td><td>2</td>" in page
+
+
+def test_the_demo_ends_with_its_headline_numbers():
+    """The lines ``mace demo`` prints last: each method's row, then the splats, the merged file's own score
+    beside the views' (what a viewer of merged.ply sees is not what each view gives)."""
+    from mace_engine.cli.demo import headline
+
+    row = {"pct_localized": 94.0, "median_t_cm": 87.7, "median_r_deg": 5.55, "pct_25cm_2deg": 25.0,
+           "latency_ms_median": 35.0}
+    r = {"localization": [{"method": "ACE", **row, "median_t_cm": float("inf")}, {"method": "MACE", **row}],
+         "splat": {"input_view": {"psnr": 41.61}, "heldout_view": None, "merged_input_view": {"psnr": 20.0}}}
+    assert headline(r) == ["ACE    94% localized, median n/a (under half localized), 25% within 25 cm / 2 deg, latency 35 ms",
+                           "MACE   94% localized, median 87.7 cm / 5.55 deg, 25% within 25 cm / 2 deg, latency 35 ms",
+                           "splats input-view PSNR 41.61 dB; merged.ply at input views 20.00 dB"]

@@ -22,16 +22,24 @@ def run(args: argparse.Namespace) -> int:
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     cfg = DemoConfig(**{**cfg.__dict__, "seed": args.seed})
     r = run_demo(cfg, args.out)
+    print("\n".join(headline(r)))
+    print(f"report: {args.out / 'report.md'} (and report.html); total {time.time() - t0:.0f} s")
+    return 0
+
+
+def headline(r: dict) -> list[str]:
+    """The lines the demo ends with: ACE / Poker / MACE, then the splats (``run_demo``'s result)."""
     rows = {row["method"]: row for row in r["localization"]}
+    lines = []
     for name in ("ACE", "Poker", "MACE"):
         if name in rows:
             x = rows[name]
             median = (f"median {x['median_t_cm']:.1f} cm / {x['median_r_deg']:.2f} deg"
                       if x["median_t_cm"] != float("inf") else "median n/a (under half localized)")
-            print(f"{name:6s} {x['pct_localized']:.0f}% localized, {median}, "
-                  f"{x['pct_25cm_2deg']:.0f}% within 25 cm / 2 deg, latency {x['latency_ms_median']:.0f} ms")
+            lines.append(f"{name:6s} {x['pct_localized']:.0f}% localized, {median}, "
+                         f"{x['pct_25cm_2deg']:.0f}% within 25 cm / 2 deg, latency {x['latency_ms_median']:.0f} ms")
     s = r["splat"]
-    print(f"splats input-view PSNR {s['input_view']['psnr']:.2f} dB; held-out "
-          f"{s['heldout_view']['psnr']:.2f} dB" if s["heldout_view"] else "")
-    print(f"report: {args.out / 'report.md'} (and report.html); total {time.time() - t0:.0f} s")
-    return 0
+    said = f"splats input-view PSNR {s['input_view']['psnr']:.2f} dB"
+    said += f"; held-out {s['heldout_view']['psnr']:.2f} dB" if s["heldout_view"] else ""
+    merged = s.get("merged_input_view")  # merged.ply, the file a viewer opens: every view's Gaussians together
+    return lines + [said + (f"; merged.ply at input views {merged['psnr']:.2f} dB" if merged else "")]

@@ -53,8 +53,11 @@ def render_score(g: Gaussians, c2w_44: np.ndarray, image_HW3: np.ndarray, K_33: 
 def score_photo_splats(head: GaussianHead, localizer: Localizer, capture: Capture, split: str, rows: list[dict],
                        cfg: PhotoScoreConfig = PhotoScoreConfig()) -> dict:
     """``rows``: ``evaluate``'s per-frame results for ``split``, in its frame order. Returns a summary (mean
-    of each kind over the frames it applies to, with their count) and one row per frame."""
+    of each kind over the frames it applies to, with their count) and one row per frame. Holds every
+    localized frame's Gaussians at once (about 56 bytes each: 0.5 GB for 120 frames of 76,800)."""
     frames = capture.split(split)
+    if len(rows) != len(frames):
+        raise ValueError(f"{len(rows)} results for the {len(frames)} frames of split {split!r}")
     made: dict[int, tuple[Gaussians, float]] = {}  # frame index -> its splats, pixel width at median depth
     with Progress("photo splats", len(frames)) as bar:
         for i, (f, row) in enumerate(zip(frames, rows)):
