@@ -564,6 +564,15 @@ def test_a_photo_splats_from_the_expert_that_localized_it(k2_map, tiny_scene):
     assert torch.equal(by_routed.logdepth_1hw, by_default.logdepth_1hw)
     assert torch.allclose(by_other.logdepth_1hw, logdepth(other), atol=1e-5)
     assert (by_other.logdepth_1hw - by_default.logdepth_1hw).abs().max() > 1e-2  # two experts, two depths
+    # the features localizing computed (``mace localize --splat-head``): the same view, the encoder run once
+    res = loc.localize(*load_frame_image(frame, m.short_side))
+    assert res.feats_Chw is not None and torch.equal(res.feats_Chw, feats) and "feats_Chw" not in res.to_dict()
+    for e, view in ((routed, by_routed), (other, by_other)):
+        given = make_view(loc, frame, expert=e, feats_Chw=res.feats_Chw)
+        assert given.expert == e and torch.equal(given.logdepth_1hw, view.logdepth_1hw)
+        assert torch.equal(given.feats_Chw, view.feats_Chw) and torch.equal(given.image_3HW, view.image_3HW)
+    with pytest.raises(ValueError, match="without expert"):
+        make_view(loc, frame, feats_Chw=res.feats_Chw)
 
 
 def test_localization_bench_rejects_unknown_variants(tmp_path):

@@ -134,7 +134,7 @@ def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
                    **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
             if head is not None and res.pnp.localized:
                 name = unique_name(path.stem, used)
-                splats, footprint = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta)
+                splats, footprint = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
                 write_splats(tmp / f"{name}.ply", splats)
                 footprints.append(footprint)
                 row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")

@@ -45,6 +45,9 @@ class LocalizeResult:
     #: The routed expert's share of the gate memory's vote (0..1); None without a memory. At a high vote power
     #: ``confidence`` is ~1 whatever the vote: this says how many of the nearest mapping samples agree.
     vote_share: float | None = None
+    #: The image's encoder features ``(C, h, w)``, kept so a caller can reuse them (a photo's splats,
+    #: ``make_view(feats_Chw=)``) without running the encoder again; not in ``to_dict``.
+    feats_Chw: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         """The per-frame fields every report shares (``c2w``: camera-to-world, OpenCV axes, or None)."""
@@ -184,7 +187,7 @@ class Localizer:
         t3 = time.perf_counter()
         return LocalizeResult(res, expert, {**timings, "ransac": 1e3 * (t3 - t2 - self._refine_s),
                                             "refine": 1e3 * self._refine_s, "total": 1e3 * (t3 - t0)},
-                              conf, routed, run, refinement, vote)
+                              conf, routed, run, refinement, vote, feats)
 
     def _refined(self, image_HW3: np.ndarray, K_33: np.ndarray, res: PnPResult) -> tuple[PnPResult, dict | None]:
         """``res`` with its pose refined on the landmarks, or unchanged where the refinement does not hold (or

@@ -47,13 +47,14 @@ def load_head(path: Path, channels: int | None = None) -> GaussianHead:
 
 @torch.no_grad()
 def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44: np.ndarray, expert: int,
-                 meta: dict | None = None) -> tuple[SplatSet, float]:
+                 meta: dict | None = None, feats_Chw: torch.Tensor | None = None) -> tuple[SplatSet, float]:
     """One Gaussian per working-resolution pixel of ``frame``'s photo: centres on each pixel's ray at the
     depth of ``expert``'s scene coordinates, seen from ``c2w_44`` (camera-to-world, OpenCV axes, the pose
     that localized it); appearance and shape from the head. World frame of the map; ``meta`` goes into the
     file (unit, up). Also the width of one pixel at the photo's median depth (world units), which scales
-    the voxel ``merge_photo_files`` merges by."""
-    view = make_view(localizer, frame, c2w_44, expert=expert)
+    the voxel ``merge_photo_files`` merges by. ``feats_Chw``: the photo's encoder features from localizing
+    it (``LocalizeResult.feats_Chw``), so the encoder does not run twice."""
+    view = make_view(localizer, frame, c2w_44, expert=expert, feats_Chw=feats_Chw)
     return to_splat_set(view_gaussians(head, view), meta), view.pixel_width()
 
 

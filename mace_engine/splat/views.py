@@ -67,15 +67,21 @@ def upsample_depth(logdepth_1hw: torch.Tensor, H: int, W: int, cell_offset_px: f
 
 
 def make_view(localizer: Localizer, frame: Frame, c2w_44: np.ndarray | None = None,
-              expert: int | None = None) -> SplatView:
+              expert: int | None = None, feats_Chw: torch.Tensor | None = None) -> SplatView:
     """The view of ``frame`` at the map's working resolution; ``c2w_44`` overrides its pose (e.g. the
     localized one for a photo without ground truth), ``expert`` the gate's choice of expert (e.g. the one
-    whose points localized it)."""
+    whose points localized it). ``feats_Chw``: the image's encoder features when already computed (e.g.
+    ``LocalizeResult.feats_Chw``; then ``expert`` must be given): the encoder and gate do not run again."""
     image, K = load_frame_image(frame, localizer.map.short_side)
-    feats, pts_N3, routed, _ = localizer.predict(image)
-    expert = routed if expert is None else expert
-    if expert != routed:
-        pts_N3 = localizer.expert_points(feats, expert)
+    if feats_Chw is None:
+        feats, pts_N3, routed, _ = localizer.predict(image)
+        expert = routed if expert is None else expert
+        if expert != routed:
+            pts_N3 = localizer.expert_points(feats, expert)
+    else:
+        if expert is None:
+            raise ValueError("make_view: feats_Chw without expert (the gate does not run on given features)")
+        feats, pts_N3 = feats_Chw, localizer.expert_points(feats_Chw, expert)
     C, h, w = feats.shape
     c2w = torch.as_tensor(frame.c2w_44 if c2w_44 is None else c2w_44, dtype=torch.float32)
     cam_N3 = (pts_N3 - c2w[:3, 3]) @ c2w[:3, :3]  # world -> camera: R^T (X - t)
