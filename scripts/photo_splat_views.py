@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from export.io import read_splats
 from mace_engine.data import Frame, load_capture
 from mace_engine.data.images import load_frame_image

@@ -19,7 +19,8 @@ from mace_engine.data.images import image_size, load_frame_image
 from mace_engine.data.readers.textfiles import read_matrix
 from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
-from mace_engine.splat.photos import MERGED_FILE, load_head, merge_photo_files, photo_splats
+from mace_engine.splat.merge import MERGED_FILE
+from mace_engine.splat.photos import load_head, merge_photo_files, photo_splats
 
 
 def register(sub) -> None:

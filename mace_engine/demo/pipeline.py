@@ -24,6 +24,7 @@ from mace_engine.encoders import encoder_from_info
 from mace_engine.localize.localizer import Localizer
 from mace_engine.model.mapfile import load_map
 from mace_engine.precision import bf16_is_native, torch_cpu_capability
+from mace_engine.splat.merge import MERGED_FILE
 from mace_engine.splat.pipeline import SplatJob, evenly, mapping_views, run_splat
 from mace_engine.splat.train import SplatConfig
 from mace_engine.splat.views import make_view
@@ -121,7 +122,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
         timings["baseline_3dgs_s"] = time.time() - t
     t = time.time()
     cams = localized_cameras(loc_table["frames"]["MACE"], capture)
-    merged, _ = read_splats(splat_dir / "merged.ply")
+    merged, _ = read_splats(splat_dir / MERGED_FILE)
     assets = {}
     for fmt in ("ply", "glb", "usdz"):
         path = out / "assets" / f"scene.{fmt}"
@@ -129,7 +130,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
         assets[fmt] = {"path": str(path), "mb": path.stat().st_size / 1e6}
     timings["export_s"] = time.time() - t
     t = time.time()
-    blend = build_blend(out, mace_map, capture, splat_dir / "merged.ply")
+    blend = build_blend(out, mace_map, capture, splat_dir / MERGED_FILE)
     timings["blend_s"] = time.time() - t
     timings["total_s"] = time.time() - t0
     result = {"preset": cfg.preset, "config": dataclasses.asdict(cfg), "localization": loc_table["rows"],

@@ -9,6 +9,8 @@ import torch
 from export.splats import SplatSet
 from mace_engine.render import Gaussians
 
+MERGED_FILE = "merged.ply"  # a merged set's file: in `mace splat`'s folder, and beside a run's photo splats
+
 
 def to_splat_set(g: Gaussians, meta: dict | None = None) -> SplatSet:
     return SplatSet(g.means_N3.detach().numpy(), g.quats_N4.detach().numpy(), g.scales_N3.detach().numpy(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from pytorch_msssim import ssim as _ssim
 
@@ -18,6 +19,14 @@ def ssim(pred_HW3: torch.Tensor, target_HW3: torch.Tensor) -> float:
     a = pred_HW3.clamp(0, 1).permute(2, 0, 1)[None].float()
     b = target_HW3.permute(2, 0, 1)[None].float()
     return float(_ssim(a, b, data_range=1.0, size_average=True))
+
+
+def mean_scores(scores: list[dict], keys: tuple[str, ...] = ("psnr", "ssim")) -> dict | None:
+    """Each of ``keys``' mean over ``scores`` (one dict of metrics per view), with their count under "n";
+    None for no views."""
+    if not scores:
+        return None
+    return {**{k: float(np.mean([s[k] for s in scores])) for k in keys}, "n": len(scores)}
 
 
 def dssim_loss(pred_HW3: torch.Tensor, target_HW3: torch.Tensor) -> torch.Tensor:

@@ -21,7 +21,7 @@ from mace_engine.progress import Progress
 from mace_engine.render import Gaussians, render
 from mace_engine.splat.head import GaussianHead
 from mace_engine.splat.merge import merge_views
-from mace_engine.splat.metrics import psnr, ssim
+from mace_engine.splat.metrics import mean_scores, psnr, ssim
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import make_view, nearest_poses
 
@@ -81,11 +81,6 @@ def score_photo_splats(head: GaussianHead, localizer: Localizer, capture: Captur
                                  "from": [frames[j].name for j in near]}
             out.append(r)
             bar.update_to(i + 1)
-    return {"summary": {k: _means([r[k] for r in out if k in r]) for k in KINDS}, "nearest": cfg.nearest,
-            "voxel_px": cfg.voxel_px, "frames": out}
+    summary = {k: mean_scores([r[k] for r in out if k in r], ("psnr", "ssim", "covered")) for k in KINDS}
+    return {"summary": summary, "nearest": cfg.nearest, "voxel_px": cfg.voxel_px, "frames": out}
 
-
-def _means(scores: list[dict]) -> dict | None:
-    if not scores:
-        return None
-    return {**{m: float(np.mean([s[m] for s in scores])) for m in ("psnr", "ssim", "covered")}, "n": len(scores)}

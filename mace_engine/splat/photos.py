@@ -19,8 +19,6 @@ from mace_engine.splat.merge import from_splat_set, merge_views, to_splat_set
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import make_view
 
-MERGED_FILE = "merged.ply"  # beside the photos' own PLYs: all of them, one Gaussian per voxel
-
 
 def load_head(path: Path, channels: int | None = None) -> GaussianHead:
     """The head in ``path`` (a ``gaussian_head.pt``, or the ``mace splat`` folder holding one), checked to

@@ -21,8 +21,8 @@ from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
 from mace_engine.render import Gaussians
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, GaussianHeadConfig
-from mace_engine.splat.merge import concat_gaussians, merge_views, to_splat_set, voxel_size_m
-from mace_engine.splat.metrics import psnr, ssim
+from mace_engine.splat.merge import MERGED_FILE, concat_gaussians, merge_views, to_splat_set, voxel_size_m
+from mace_engine.splat.metrics import mean_scores, psnr, ssim
 from mace_engine.splat.photo_scores import render_score
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
 from mace_engine.splat.views import SplatView, make_view, nearest_poses
@@ -66,26 +66,16 @@ def score(head: GaussianHead, views: list[SplatView], localizer: Localizer, capt
     for i, v in enumerate(evenly(views, job.eval_views)):
         o = render_view(view_gaussians(head, v), v)
         target = v.image_3HW.permute(1, 2, 0)
-        scores["input_view"].append((psnr(o.image_HW3, target), ssim(o.image_HW3, target)))
+        scores["input_view"].append({"psnr": psnr(o.image_HW3, target), "ssim": ssim(o.image_HW3, target)})
         if i == 0:
             strip(target, o.image_HW3).save(out / "input_view.png")
-    test = evenly(capture.split("test"), job.eval_views)
-    for i, f in enumerate(test):
-        tv = make_view(localizer, f)
+    for i, f in enumerate(evenly(capture.split("test"), job.eval_views)):
         g = concat_gaussians([view_gaussians(head, views[j]) for j in nearest_views(f, views, job.nearest)])
-        o = render_view(g, tv)
-        target = tv.image_3HW.permute(1, 2, 0)
-        scores["heldout_view"].append((psnr(o.image_HW3, target), ssim(o.image_HW3, target)))
+        keep = []  # photo and render, for the strip
+        scores["heldout_view"].append(render_score(g, f.c2w_44, *load_frame_image(f, localizer.map.short_side), keep))
         if i == 0:
-            strip(target, o.image_HW3).save(out / "heldout_view.png")
+            strip(*(torch.from_numpy(x) for x in keep)).save(out / "heldout_view.png")
     return {k: mean_scores(v) for k, v in scores.items()}
-
-
-def mean_scores(pairs: list[tuple[float, float]]) -> dict | None:
-    """Mean PSNR and SSIM of (psnr, ssim) pairs, with their count; None for none."""
-    if not pairs:
-        return None
-    return {"psnr": float(np.mean([a for a, _ in pairs])), "ssim": float(np.mean([b for _, b in pairs])), "n": len(pairs)}
 
 
 @torch.no_grad()
@@ -96,11 +86,9 @@ def score_merged(merged: Gaussians, views: list[SplatView], localizer: Localizer
     inputs = []
     for v in evenly(views, n):
         pred, target = render_view(merged, v).image_HW3, v.image_3HW.permute(1, 2, 0)
-        inputs.append((psnr(pred, target), ssim(pred, target)))
-    held = []
-    for f in evenly(capture.split("test"), n):
-        h = render_score(merged, f.c2w_44, *load_frame_image(f, localizer.map.short_side))
-        held.append((h["psnr"], h["ssim"]))
+        inputs.append({"psnr": psnr(pred, target), "ssim": ssim(pred, target)})
+    held = [render_score(merged, f.c2w_44, *load_frame_image(f, localizer.map.short_side))
+            for f in evenly(capture.split("test"), n)]
     return {"merged_input_view": mean_scores(inputs), "merged_heldout_view": mean_scores(held)}
 
 
@@ -132,7 +120,7 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
             write_splats(tmp / "views" / f"{Path(v.name).stem}.ply", to_splat_set(g, meta))
         voxel = voxel_size_m(views, job.voxel_px)
         merged = merge_views(parts, voxel)
-        write_splats(tmp / "merged.ply", to_splat_set(merged, meta))
+        write_splats(tmp / MERGED_FILE, to_splat_set(merged, meta))
         metrics.update(score_merged(merged, views, localizer, capture, min(job.eval_views, job.merged_eval_views)))
         metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
                         "n_gaussians": len(merged.opacities_N), "n_gaussians_per_view": int(parts[0].opacities_N.numel()),
