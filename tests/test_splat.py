@@ -118,6 +118,8 @@ def test_splat_cli_writes_everything(tiny_splat_head):
     assert 5 < m["merged_input_view"]["psnr"] < m["input_view"]["psnr"], m
     merged, _ = read_splats(out / "merged.ply")
     assert len(merged) == m["n_gaussians"] > 1000
+    # fused first: each view loses what a neighbour sees with a finer pixel (2 % here: the tiny views overlap little)
+    assert m["fusion"]["tolerance"] == 0.05 and m["n_gaussians"] <= m["fusion"]["kept"] < m["fusion"]["of"], m
     assert merged.meta["up"] == "+z", merged.meta  # so a glTF / USD export of it stands upright
     assert len(list((out / "views").glob("*.ply"))) >= 1
     from PIL import Image
@@ -197,15 +199,18 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
         moved[:3, 3] += 2.0 * c2w[:3, 0]  # 2 m to the camera's right
         off_pose = psnr(render(g, moved, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)
         assert at_pose > 30 and at_pose > off_pose + 10, (f["name"], at_pose, off_pose)
-    # merged.ply: every photo's splats, one per voxel, as one merge of them all would give (read one at a time)
+    # merged.ply: the photos' splats fused (what another photo sees better dropped), then one per voxel: fewer
+    # than one merge of them all without fusion, and each of them one of the photos' own Gaussians
     from mace_engine.splat.merge import merge_views
 
     assert poses["merged_splats"] == "poses_splats/merged.ply" and poses["merge_voxel"] > 0
+    assert poses["fuse_tolerance"] == 0.05
     merged, _ = read_splats(out.parent / poses["merged_splats"])
     parts = [from_splat_set(read_splats(out.parent / f["splats"])[0]) for f in frames if "splats" in f]
-    once = merge_views(parts, poses["merge_voxel"])
-    assert len(merged) == poses["merged_gaussians"] == len(once.opacities_N) < sum(len(p.opacities_N) for p in parts)
-    assert np.array_equal(merged.positions_N3, once.means_N3.numpy()) and merged.meta == {"unit": "m", "up": "+z"}
+    unfused = merge_views(parts, poses["merge_voxel"])
+    assert len(merged) == poses["merged_gaussians"] < len(unfused.opacities_N) < sum(len(p.opacities_N) for p in parts)
+    every = {tuple(x) for p in parts for x in p.means_N3.numpy().tolist()}
+    assert all(tuple(x) in every for x in merged.positions_N3.tolist()) and merged.meta == {"unit": "m", "up": "+z"}
     # the photo copied under another name lands on the same Gaussians: the merge keeps one of each pair
     assert len(merged) <= sum(len(p.opacities_N) for p in parts) - len(parts[1].opacities_N) * 0.9
     assert sorted(p.name for p in (out.parent / "poses_splats").iterdir()) == sorted(
@@ -275,3 +280,7 @@ def test_photo_splats_refuse_a_bad_head_and_a_folder_they_would_replace(tiny_map
     r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, "--splat-dir", tiny_splat_head)
     assert r.returncode != 0 and "give another --splat-dir" in r.stderr, r.stderr
     assert sorted(p.name for p in tiny_splat_head.iterdir()) == before and not out.exists()
+    for bad in (["--fuse-tolerance", "-0.1"], ["--fuse-tolerance", "nan"], ["--fuse-neighbours", "0"]):
+        r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, *bad)
+        assert r.returncode != 0 and bad[0] in r.stderr and "Traceback" not in r.stderr, (bad, r.stderr)
+    assert not out.exists()

@@ -140,3 +140,26 @@ def mapping_config(args: argparse.Namespace):
                                gate=dataclasses.replace(d.gate, iterations=args.gate_iterations, words=args.gate_words,
                                                          knn=args.gate_knn, vote_power=args.gate_vote_power),
                                balance=dataclasses.replace(d.balance, target=args.balance_target))
+
+
+def add_fusion_options(p: argparse.ArgumentParser) -> None:
+    """How merged.ply fuses views (``mace splat``) or photos (``mace localize --splat-head``)."""
+    from mace_engine.splat.fusion import FusionConfig  # torch: only when the command runs
+
+    d = FusionConfig()
+    g = p.add_argument_group("merged.ply fusion")
+    g.add_argument("--fuse-tolerance", type=float, default=d.tolerance, metavar="REL",
+                   help="drop a view's Gaussian where another view sees the same surface (the point within this "
+                        f"relative depth of that view's) with a finer pixel; 0 keeps every view's (default {d.tolerance})")
+    g.add_argument("--fuse-neighbours", type=int, default=d.neighbours, metavar="N",
+                   help=f"the nearest views checked for each view (default {d.neighbours})")
+
+
+def fusion_config(args: argparse.Namespace):
+    from mace_engine.splat.fusion import FusionConfig
+
+    if not args.fuse_tolerance >= 0:  # NaN included
+        raise MaceError(f"--fuse-tolerance must be 0 or more, got {args.fuse_tolerance}")
+    if args.fuse_neighbours < 1:
+        raise MaceError(f"--fuse-neighbours must be 1 or more, got {args.fuse_neighbours}")
+    return FusionConfig(tolerance=args.fuse_tolerance, neighbours=args.fuse_neighbours)

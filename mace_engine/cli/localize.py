@@ -12,6 +12,7 @@ import numpy as np
 from export.conventions import centred_intrinsics
 from export.io import write_splats
 from mace_engine.atomic import atomic_dir, atomic_file
+from mace_engine.cli.common import add_fusion_options, fusion_config
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import Frame
 from mace_engine.data.exif import exif_focal_px
@@ -19,8 +20,10 @@ from mace_engine.data.images import image_size, load_frame_image
 from mace_engine.data.readers.textfiles import read_matrix
 from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
+from mace_engine.splat.fusion import FusionConfig
 from mace_engine.splat.merge import MERGED_FILE
 from mace_engine.splat.photos import load_head, merge_photo_files, photo_splats
+from mace_engine.splat.views import ViewDepth
 
 
 def register(sub) -> None:
@@ -42,6 +45,7 @@ def register(sub) -> None:
     p.add_argument("--merge-voxel-px", type=float, default=1.0, metavar="PX",
                    help="merged.ply keeps one Gaussian per voxel this many pixel widths wide at the photos' "
                         "median depth (as `mace splat` merges its views)")
+    add_fusion_options(p)
     add_pnp_options(p)
     p.set_defaults(func=run)
 
@@ -82,12 +86,13 @@ def run(args: argparse.Namespace) -> int:
     splat_dir = splat_dir_for(args) if head is not None else None
     if head is not None and args.merge_voxel_px <= 0:
         raise MaceError(f"--merge-voxel-px must be positive, got {args.merge_voxel_px}")
+    fusion = fusion_config(args)
     merged = {}
     with contextlib.ExitStack() as stack:  # the PLYs' folder replaces the old one only once every photo is done
         tmp = stack.enter_context(atomic_dir(splat_dir)) if splat_dir is not None else None
-        rows, footprints = localize_all(loc, args, head, tmp, splat_dir)
-        if footprints:
-            merged = write_merged(tmp, splat_dir, rows, footprints, splat_meta(loc), args)
+        rows, depths = localize_all(loc, args, head, tmp, splat_dir)
+        if depths:
+            merged = write_merged(tmp, splat_dir, rows, depths, splat_meta(loc), args, fusion)
     with atomic_file(args.out, "w") as f:
         json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
                                  "K in OpenCV pixel convention at the image file's resolution",
@@ -107,24 +112,26 @@ def splat_meta(loc) -> dict:
     return {k: v for k, v in {"unit": loc.map.scene.get("unit"), "up": loc.map.up}.items() if v}
 
 
-def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], footprints: list[float], meta: dict,
-                 args: argparse.Namespace) -> dict:
-    """merged.ply from the photos' PLYs just written to ``tmp``; the poses.json keys that name it."""
-    voxel = args.merge_voxel_px * float(np.median(footprints))
+def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], depths: list[ViewDepth], meta: dict,
+                 args: argparse.Namespace, fusion: FusionConfig) -> dict:
+    """merged.ply from the photos' PLYs just written to ``tmp`` (``depths``: their photos' cameras and
+    depths, in the same order); the poses.json keys that name it."""
+    voxel = args.merge_voxel_px * float(np.median([d.pixel_width() for d in depths]))
     files = [tmp / Path(r["splats"]).name for r in rows if "splats" in r]
-    s = merge_photo_files(files, voxel, meta)
+    s = merge_photo_files(files, voxel, meta, views=depths, fusion=fusion)
     write_splats(tmp / MERGED_FILE, s)
     rel = os.path.relpath(splat_dir / MERGED_FILE, args.out.parent).replace(os.sep, "/")
-    return {"merged_splats": rel, "merged_gaussians": len(s.opacities_N), "merge_voxel": voxel}
+    return {"merged_splats": rel, "merged_gaussians": len(s.opacities_N), "merge_voxel": voxel,
+            "fuse_tolerance": fusion.tolerance}
 
 
 def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
-                 splat_dir: Path | None) -> tuple[list[dict], list[float]]:
+                 splat_dir: Path | None) -> tuple[list[dict], list[ViewDepth]]:
     """One poses.json row per photo; with a head, each localized photo's splats written into ``tmp`` (the
     folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder, and each one's
-    pixel width at its median depth (world units)."""
+    camera and depth (for the merge), in the order of the files."""
     meta = splat_meta(loc)
-    rows, footprints, used = [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
+    rows, depths, used = [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
     with Progress("localize", len(args.images)) as bar:
         for i, path in enumerate(args.images):
             K, w, h = intrinsics_for(path, args)
@@ -135,14 +142,14 @@ def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
                    **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
             if head is not None and res.pnp.localized:
                 name = unique_name(path.stem, used)
-                splats, footprint = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
+                splats, depth = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
                 write_splats(tmp / f"{name}.ply", splats)
-                footprints.append(footprint)
+                depths.append(depth)
                 row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)
-    return rows, footprints
+    return rows, depths
 
 
 def unique_name(stem: str, used: set[str]) -> str:

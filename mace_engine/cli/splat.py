@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from mace_engine.cli.common import add_read_options, read_options
+from mace_engine.cli.common import add_fusion_options, add_read_options, fusion_config, read_options
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import load_capture
 from mace_engine.splat.pipeline import SplatJob, run_splat
@@ -23,15 +23,17 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=SplatJob().train.minutes, help="head training budget")
     p.add_argument("--views", type=int, default=SplatJob().max_views, help="mapping views used (evenly spaced)")
     p.add_argument("--eval-views", type=int, default=SplatJob().eval_views, help="input / held-out views scored")
+    add_fusion_options(p)
     add_pnp_options(p)
     add_read_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    fusion = fusion_config(args)  # a bad option fails before the capture is read
     capture = load_capture(args.data, read_options(args))
     job = SplatJob(train=dataclasses.replace(SplatJob().train, minutes=args.minutes), max_views=args.views,
-                   eval_views=args.eval_views)
+                   eval_views=args.eval_views, fusion=fusion)
     m = run_splat(localizer_from_args(args), capture, args.out, job)
     print(f"wrote {args.out}: {m['n_gaussians']} merged Gaussians; {m['steps']} steps in {m['train_s']:.0f} s; "
           f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}; merged.ply at input "

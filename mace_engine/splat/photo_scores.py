@@ -3,7 +3,7 @@ split is turned into splats as ``mace localize --splat-head`` turns a photo (at 
 expert that localized it), then rendered
 - at its localized pose, against its photo: what the head reproduces of what it saw;
 - at its ground-truth pose: the same, moved by the localization error;
-and every frame (localized or not) is rendered *held out*, at its ground-truth pose, from the merge of its
+and every frame (localized or not) is rendered *held out*, at its ground-truth pose, from the merge (fused, as `mace localize` fuses photos) of its
 ``nearest`` other localized frames' splats (by ground-truth position and direction), as ``mace splat``
 scores its held-out views from their nearest mapping views. PSNR / SSIM over the whole frame at the map's
 working resolution, and the share of pixels the splats cover (alpha > 0.5)."""
@@ -19,11 +19,12 @@ from mace_engine.data.images import load_frame_image
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
 from mace_engine.render import Gaussians, render
+from mace_engine.splat.fusion import FusionConfig, fuse_views
 from mace_engine.splat.head import GaussianHead
 from mace_engine.splat.merge import merge_views
 from mace_engine.splat.metrics import mean_scores, psnr, ssim
 from mace_engine.splat.train import view_gaussians
-from mace_engine.splat.views import make_view, nearest_poses
+from mace_engine.splat.views import ViewDepth, make_view, nearest_poses
 
 KINDS = ("at_localized_pose", "at_true_pose", "held_out")
 
@@ -32,6 +33,7 @@ KINDS = ("at_localized_pose", "at_true_pose", "held_out")
 class PhotoScoreConfig:
     nearest: int = 2  # other photos whose merged splats render a held-out frame
     voxel_px: float = 1.0  # their merge's voxel, in pixel widths at their median depth (as `mace localize`)
+    fusion: FusionConfig = FusionConfig()  # and their fusion before it (as `mace localize`)
 
 
 @torch.no_grad()
@@ -58,12 +60,12 @@ def score_photo_splats(head: GaussianHead, localizer: Localizer, capture: Captur
     frames = capture.split(split)
     if len(rows) != len(frames):
         raise ValueError(f"{len(rows)} results for the {len(frames)} frames of split {split!r}")
-    made: dict[int, tuple[Gaussians, float]] = {}  # frame index -> its splats, pixel width at median depth
+    made: dict[int, tuple[Gaussians, ViewDepth]] = {}  # frame index -> its splats, its camera and depth
     with Progress("photo splats", len(frames)) as bar:
         for i, (f, row) in enumerate(zip(frames, rows)):
             if row["localized"]:
                 view = make_view(localizer, f, np.array(row["c2w"]), expert=row["expert"])
-                made[i] = view_gaussians(head, view), view.pixel_width()
+                made[i] = view_gaussians(head, view), view.depth_view()
             bar.update_to(i + 1)
     out = []
     with Progress("score photo splats", len(frames)) as bar:
@@ -76,11 +78,13 @@ def score_photo_splats(head: GaussianHead, localizer: Localizer, capture: Captur
             others = [j for j in made if j != i]
             if others:
                 near = [others[n] for n in nearest_poses(f.c2w_44, [frames[j].c2w_44 for j in others], cfg.nearest)]
-                voxel = cfg.voxel_px * float(np.median([made[j][1] for j in near]))
-                r["held_out"] = {**render_score(merge_views([made[j][0] for j in near], voxel), f.c2w_44, image, K),
+                voxel = cfg.voxel_px * float(np.median([made[j][1].pixel_width() for j in near]))
+                fused = fuse_views([made[j][0] for j in near], [made[j][1] for j in near], cfg.fusion)
+                r["held_out"] = {**render_score(merge_views(fused, voxel), f.c2w_44, image, K),
                                  "from": [frames[j].name for j in near]}
             out.append(r)
             bar.update_to(i + 1)
     summary = {k: mean_scores([r[k] for r in out if k in r], ("psnr", "ssim", "covered")) for k in KINDS}
-    return {"summary": summary, "nearest": cfg.nearest, "voxel_px": cfg.voxel_px, "frames": out}
+    return {"summary": summary, "nearest": cfg.nearest, "voxel_px": cfg.voxel_px,
+            "fuse_tolerance": cfg.fusion.tolerance, "frames": out}
 

@@ -14,10 +14,11 @@ from mace_engine.data import Frame
 from mace_engine.errors import MaceError
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
+from mace_engine.splat.fusion import FusionConfig, keep, seen_better_elsewhere
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, head_from_state_dict
 from mace_engine.splat.merge import from_splat_set, merge_views, to_splat_set
 from mace_engine.splat.train import view_gaussians
-from mace_engine.splat.views import make_view
+from mace_engine.splat.views import ViewDepth, make_view
 
 
 def load_head(path: Path, channels: int | None = None) -> GaussianHead:
@@ -45,30 +46,35 @@ def load_head(path: Path, channels: int | None = None) -> GaussianHead:
 
 @torch.no_grad()
 def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44: np.ndarray, expert: int,
-                 meta: dict | None = None, feats_Chw: torch.Tensor | None = None) -> tuple[SplatSet, float]:
+                 meta: dict | None = None, feats_Chw: torch.Tensor | None = None) -> tuple[SplatSet, ViewDepth]:
     """One Gaussian per working-resolution pixel of ``frame``'s photo: centres on each pixel's ray at the
     depth of ``expert``'s scene coordinates, seen from ``c2w_44`` (camera-to-world, OpenCV axes, the pose
     that localized it); appearance and shape from the head. World frame of the map; ``meta`` goes into the
-    file (unit, up). Also the width of one pixel at the photo's median depth (world units), which scales
-    the voxel ``merge_photo_files`` merges by. ``feats_Chw``: the photo's encoder features from localizing
+    file (unit, up). Also the photo's camera and depth, which ``merge_photo_files`` fuses the photos by
+    (and whose pixel width scales its voxel). ``feats_Chw``: the photo's encoder features from localizing
     it (``LocalizeResult.feats_Chw``), so the encoder does not run twice."""
     view = make_view(localizer, frame, c2w_44, expert=expert, feats_Chw=feats_Chw)
-    return to_splat_set(view_gaussians(head, view), meta), view.pixel_width()
+    return to_splat_set(view_gaussians(head, view), meta), view.depth_view()
 
 
 @torch.no_grad()
-def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None,
-                      chunk: int = 4_000_000) -> SplatSet:
-    """The photos' splat files as one set: near-transparent Gaussians dropped, then one Gaussian per
+def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None, chunk: int = 4_000_000,
+                      views: list[ViewDepth] | None = None, fusion: FusionConfig = FusionConfig()) -> SplatSet:
+    """The photos' splat files as one set. With ``views`` (file ``j``'s photo's camera and depth, as
+    ``photo_splats`` gives them) each file first loses what another photo sees better (``fusion.py``). Then
+    near-transparent Gaussians are dropped, and one Gaussian is kept per
     ``voxel``-wide cube (world units), the most opaque, earlier files winning ties (``merge_views``). Files
     are read until about ``chunk`` Gaussians wait, which are then merged into the set so far, so memory holds
     the merged set and one chunk, not every photo, and each merge sorts the set once a chunk, not once a
     photo. The result is the same as merging them all at once (a voxel keeps its maximum, whatever the
-    grouping)."""
+    grouping; fusion looks at one file and the photos' depths)."""
+    if views is not None and len(views) != len(files):
+        raise ValueError(f"{len(views)} photo depths for {len(files)} splat files")
     merged, pending, n_pending = None, [], 0
     with Progress("merge photo splats", len(files)) as bar:
         for i, f in enumerate(files):
-            pending.append(from_splat_set(read_splats(f)[0]))
+            g = from_splat_set(read_splats(f)[0])
+            pending.append(g if views is None else keep(g, ~seen_better_elsewhere(g.means_N3, i, views, fusion)))
             n_pending += len(pending[-1].opacities_N)
             if n_pending >= chunk or i == len(files) - 1:
                 merged = merge_views(([] if merged is None else [merged]) + pending, voxel)

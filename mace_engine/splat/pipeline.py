@@ -3,6 +3,7 @@ and held-out views, metrics. Held-out (test) frames are rendered from the Gaussi
 ``nearest`` mapping views at their ground-truth poses."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -21,6 +22,7 @@ from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
 from mace_engine.render import Gaussians
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, GaussianHeadConfig
+from mace_engine.splat.fusion import FusionConfig, fuse_views
 from mace_engine.splat.merge import MERGED_FILE, concat_gaussians, merge_views, to_splat_set, voxel_size_m
 from mace_engine.splat.metrics import mean_scores, psnr, ssim
 from mace_engine.splat.photo_scores import render_score
@@ -39,6 +41,7 @@ class SplatJob:
     write_views: int = 4  # per-view PLYs written
     voxel_px: float = 1.0
     merged_eval_views: int = 4  # at most this many of those also score merged.ply (large: slow to render)
+    fusion: FusionConfig = FusionConfig()  # before the voxel merge: each surface kept from the view seeing it best
 
 
 def evenly(items: list, n: int) -> list:
@@ -92,6 +95,12 @@ def score_merged(merged: Gaussians, views: list[SplatView], localizer: Localizer
     return {"merged_input_view": mean_scores(inputs), "merged_heldout_view": mean_scores(held)}
 
 
+def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussians]) -> dict:
+    """metrics.json's record of the fusion: its settings, and Gaussians kept of all the views' Gaussians."""
+    return {**dataclasses.asdict(cfg), "kept": sum(len(g.opacities_N) for g in fused),
+            "of": sum(len(g.opacities_N) for g in parts)}
+
+
 def mapping_views(localizer: Localizer, capture: Capture, max_views: int) -> list[SplatView]:
     """``max_views`` evenly spaced mapping frames as splat views (photo, features, localizer points)."""
     frames = evenly(capture.split("train"), max_views)
@@ -119,12 +128,14 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
         for v, g in list(zip(views, parts))[:: max(1, len(views) // max(job.write_views, 1))][: job.write_views]:
             write_splats(tmp / "views" / f"{Path(v.name).stem}.ply", to_splat_set(g, meta))
         voxel = voxel_size_m(views, job.voxel_px)
-        merged = merge_views(parts, voxel)
+        fused = fuse_views(parts, [v.depth_view() for v in views], job.fusion)
+        merged = merge_views(fused, voxel)
         write_splats(tmp / MERGED_FILE, to_splat_set(merged, meta))
         metrics.update(score_merged(merged, views, localizer, capture, min(job.eval_views, job.merged_eval_views)))
         metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
                         "n_gaussians": len(merged.opacities_N), "n_gaussians_per_view": int(parts[0].opacities_N.numel()),
-                        "views": len(views), "voxel_m": voxel, "total_s": time.perf_counter() - t_start,
+                        "views": len(views), "voxel_m": voxel, "fusion": fusion_counts(job.fusion, parts, fused),
+                        "total_s": time.perf_counter() - t_start,
                         "lpips": "unavailable (needs backbone weights; none can be downloaded here)"})
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1))
         (tmp / "history.json").write_text(json.dumps(history))

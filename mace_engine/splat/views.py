@@ -18,6 +18,20 @@ from mace_engine.train.buffer import to_tensor
 DEPTH_RANGE = (0.05, 1000.0)
 
 
+@dataclass(frozen=True)
+class ViewDepth:
+    """A view's camera and per-pixel depth, without its photo and features: what fusing views needs
+    (``fusion.py``); small enough to keep for every photo of a run."""
+
+    c2w_44: torch.Tensor  # camera-to-world, OpenCV axes
+    K_33: torch.Tensor  # pixels, at depth_HW's resolution
+    depth_HW: torch.Tensor  # camera-frame z along each pixel's own ray
+
+    def pixel_width(self) -> float:
+        """Width of one pixel at the view's median depth, in world units (scales a merge voxel)."""
+        return float(self.depth_HW.median()) / float(self.K_33[0, 0])
+
+
 @dataclass
 class SplatView:
     name: str
@@ -33,9 +47,11 @@ class SplatView:
     def size(self) -> tuple[int, int]:
         return self.image_3HW.shape[2], self.image_3HW.shape[1]
 
+    def depth_view(self) -> ViewDepth:
+        return ViewDepth(self.c2w_44, self.K_33, self.depth_HW)
+
     def pixel_width(self) -> float:
-        """Width of one pixel at the view's median depth, in world units (scales a merge voxel)."""
-        return float(self.depth_HW.median()) / float(self.K_33[0, 0])
+        return self.depth_view().pixel_width()
 
     def centres_N3(self) -> torch.Tensor:
         """Each pixel back-projected along its own ray to ``depth_HW`` (world frame), row-major."""
