@@ -106,7 +106,10 @@ def test_photo_files_fuse_then_merge_the_same_in_any_chunk(tmp_path):
     assert len(fused[0].means_N3) == 4000 and all(0.4 * 4000 < len(g.means_N3) < 0.6 * 4000 for g in fused[1:])  # z within 5 % of the wall: half
     once = merge_views(fused, 0.02)
     for chunk in (1, 5000, 10 ** 9):
-        m = merge_photo_files(files, 0.02, {}, chunk=chunk, views=views)
+        m = merge_photo_files(files, 0.02, {}, chunk=chunk, views=views, fusion=FusionConfig())
         assert np.array_equal(m.positions_N3, once.means_N3.numpy()), chunk
     unfused = merge_photo_files(files, 0.02, {})
     assert len(m.opacities_N) < len(unfused.opacities_N)
+    # photos are fused only when asked: by default the photos' depths change nothing
+    plain = merge_photo_files(files, 0.02, {}, views=views)
+    assert np.array_equal(plain.positions_N3, unfused.positions_N3)

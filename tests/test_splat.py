@@ -199,22 +199,34 @@ def test_localize_turns_each_localized_photo_into_splats(tiny_map, tiny_scene, t
         moved[:3, 3] += 2.0 * c2w[:3, 0]  # 2 m to the camera's right
         off_pose = psnr(render(g, moved, torch.as_tensor(K, dtype=torch.float32), 160, 120).image_HW3.clamp(0, 1), target)
         assert at_pose > 30 and at_pose > off_pose + 10, (f["name"], at_pose, off_pose)
-    # merged.ply: the photos' splats fused (what another photo sees better dropped), then one per voxel: fewer
-    # than one merge of them all without fusion, and each of them one of the photos' own Gaussians
+    # merged.ply: every photo's splats, one per voxel, as one merge of them all would give (read one at a time);
+    # photos are not fused unless asked
     from mace_engine.splat.merge import merge_views
 
     assert poses["merged_splats"] == "poses_splats/merged.ply" and poses["merge_voxel"] > 0
-    assert poses["fuse_tolerance"] == 0.05
+    assert poses["fuse_tolerance"] == 0
     merged, _ = read_splats(out.parent / poses["merged_splats"])
     parts = [from_splat_set(read_splats(out.parent / f["splats"])[0]) for f in frames if "splats" in f]
-    unfused = merge_views(parts, poses["merge_voxel"])
-    assert len(merged) == poses["merged_gaussians"] < len(unfused.opacities_N) < sum(len(p.opacities_N) for p in parts)
-    every = {tuple(x) for p in parts for x in p.means_N3.numpy().tolist()}
-    assert all(tuple(x) in every for x in merged.positions_N3.tolist()) and merged.meta == {"unit": "m", "up": "+z"}
+    once = merge_views(parts, poses["merge_voxel"])
+    assert len(merged) == poses["merged_gaussians"] == len(once.opacities_N) < sum(len(p.opacities_N) for p in parts)
+    assert np.array_equal(merged.positions_N3, once.means_N3.numpy()) and merged.meta == {"unit": "m", "up": "+z"}
     # the photo copied under another name lands on the same Gaussians: the merge keeps one of each pair
     assert len(merged) <= sum(len(p.opacities_N) for p in parts) - len(parts[1].opacities_N) * 0.9
     assert sorted(p.name for p in (out.parent / "poses_splats").iterdir()) == sorted(
         [Path(f["splats"]).name for f in frames if "splats" in f] + ["merged.ply"])
+    # fused when asked: fewer Gaussians than that merge, each of them one of the photos' own
+    fused_out = tmp_path / "fused" / "poses.json"
+    r = _localize(tiny_map, [*images, tmp_path / "merged.png"], fused_out, "--splat-head", tiny_splat_head,
+                  "--fuse-tolerance", "0.05")
+    assert r.returncode == 0, r.stderr[-3000:]
+    fused_poses = json.loads(fused_out.read_text())
+    fused, _ = read_splats(fused_out.parent / fused_poses["merged_splats"])
+    own = [read_splats(fused_out.parent / f["splats"])[0] for f in fused_poses["frames"] if "splats" in f]
+    unfused = merge_views([from_splat_set(x) for x in own], fused_poses["merge_voxel"])
+    assert fused_poses["fuse_tolerance"] == 0.05
+    assert len(fused) == fused_poses["merged_gaussians"] < len(unfused.opacities_N)
+    every = {tuple(x) for x in np.concatenate([x.positions_N3 for x in own]).tolist()}
+    assert all(tuple(x) in every for x in fused.positions_N3.tolist())
 
 
 def test_photo_splat_files_merge_in_chunks_as_all_at_once(tmp_path):

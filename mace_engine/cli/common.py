@@ -142,11 +142,9 @@ def mapping_config(args: argparse.Namespace):
                                balance=dataclasses.replace(d.balance, target=args.balance_target))
 
 
-def add_fusion_options(p: argparse.ArgumentParser) -> None:
-    """How merged.ply fuses views (``mace splat``) or photos (``mace localize --splat-head``)."""
-    from mace_engine.splat.fusion import FusionConfig  # torch: only when the command runs
-
-    d = FusionConfig()
+def add_fusion_options(p: argparse.ArgumentParser, d) -> None:
+    """How merged.ply fuses views (``mace splat``) or photos (``mace localize --splat-head``); ``d``: the
+    command's default ``FusionConfig``."""
     g = p.add_argument_group("merged.ply fusion")
     g.add_argument("--fuse-tolerance", type=float, default=d.tolerance, metavar="REL",
                    help="drop a view's Gaussian where another view sees the same surface (the point within this "

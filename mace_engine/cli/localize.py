@@ -22,7 +22,7 @@ from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
 from mace_engine.splat.fusion import FusionConfig
 from mace_engine.splat.merge import MERGED_FILE
-from mace_engine.splat.photos import load_head, merge_photo_files, photo_splats
+from mace_engine.splat.photos import PHOTO_FUSION, load_head, merge_photo_files, photo_splats
 from mace_engine.splat.views import ViewDepth
 
 
@@ -45,7 +45,7 @@ def register(sub) -> None:
     p.add_argument("--merge-voxel-px", type=float, default=1.0, metavar="PX",
                    help="merged.ply keeps one Gaussian per voxel this many pixel widths wide at the photos' "
                         "median depth (as `mace splat` merges its views)")
-    add_fusion_options(p)
+    add_fusion_options(p, PHOTO_FUSION)
     add_pnp_options(p)
     p.set_defaults(func=run)
 

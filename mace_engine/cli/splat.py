@@ -23,7 +23,7 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=SplatJob().train.minutes, help="head training budget")
     p.add_argument("--views", type=int, default=SplatJob().max_views, help="mapping views used (evenly spaced)")
     p.add_argument("--eval-views", type=int, default=SplatJob().eval_views, help="input / held-out views scored")
-    add_fusion_options(p)
+    add_fusion_options(p, SplatJob().fusion)
     add_pnp_options(p)
     add_read_options(p)
     p.set_defaults(func=run)

@@ -23,6 +23,7 @@ from mace_engine.splat.fusion import FusionConfig, fuse_views
 from mace_engine.splat.head import GaussianHead
 from mace_engine.splat.merge import merge_views
 from mace_engine.splat.metrics import mean_scores, psnr, ssim
+from mace_engine.splat.photos import PHOTO_FUSION
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import ViewDepth, make_view, nearest_poses
 
@@ -33,7 +34,7 @@ KINDS = ("at_localized_pose", "at_true_pose", "held_out")
 class PhotoScoreConfig:
     nearest: int = 2  # other photos whose merged splats render a held-out frame
     voxel_px: float = 1.0  # their merge's voxel, in pixel widths at their median depth (as `mace localize`)
-    fusion: FusionConfig = FusionConfig()  # and their fusion before it (as `mace localize`)
+    fusion: FusionConfig = PHOTO_FUSION  # and their fusion before it (as `mace localize`: none unless asked)
 
 
 @torch.no_grad()

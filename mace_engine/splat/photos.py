@@ -21,6 +21,11 @@ from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import ViewDepth, make_view
 
 
+# Photos are fused only when asked (``--fuse-tolerance``): a few photos metres apart have no other photo to fill
+# the gaps that dropping the coarser photo's Gaussians opens (fountain and fox: 0.1-0.8 dB lower, results log).
+PHOTO_FUSION = FusionConfig(tolerance=0.0)
+
+
 def load_head(path: Path, channels: int | None = None) -> GaussianHead:
     """The head in ``path`` (a ``gaussian_head.pt``, or the ``mace splat`` folder holding one), checked to
     take ``channels`` feature channels (the map's encoder) when given."""
@@ -59,7 +64,7 @@ def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44:
 
 @torch.no_grad()
 def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None, chunk: int = 4_000_000,
-                      views: list[ViewDepth] | None = None, fusion: FusionConfig = FusionConfig()) -> SplatSet:
+                      views: list[ViewDepth] | None = None, fusion: FusionConfig = PHOTO_FUSION) -> SplatSet:
     """The photos' splat files as one set. With ``views`` (file ``j``'s photo's camera and depth, as
     ``photo_splats`` gives them) each file first loses what another photo sees better (``fusion.py``). Then
     near-transparent Gaussians are dropped, and one Gaussian is kept per
