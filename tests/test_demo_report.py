@@ -38,7 +38,7 @@ def test_report_shows_the_tables_figures_and_paired_comparison(tmp_path):
     write_report(out, result, loc_table, _capture(tmp_path))
     md = (out / "report.md").read_text()
     assert md.startswith("# MACE demo: synthetic `tiny` scene") and "4 mapping frames, 3 query frames (160x120)" in md
-    assert "- input views: PSNR 31.20 dB" in md and "(merged.ply, every view's Gaussians) at input views: PSNR 17.50 dB" in md
+    assert "- input views: PSNR 31.20 dB" in md and "(merged.ply, the views' Gaussians fused) at input views: PSNR 17.50 dB" in md
     assert "| " + " | ".join(COLUMNS) + " |" in md
     assert "- ACE: 2 of 3 localized" in md and "- MACE: 3 of 3 localized" in md
     # MACE against ACE: both localize 2, only MACE 1; on the shared two MACE is closer once (2.5 vs 3.0)

@@ -103,7 +103,8 @@ def test_photo_files_fuse_then_merge_the_same_in_any_chunk(tmp_path):
     views = [view] * 4
     parts = [from_splat_set(read_splats(f)[0]) for f in files]
     fused = [keep(g, ~seen_better_elsewhere(g.means_N3, j, views, FusionConfig())) for j, g in enumerate(parts)]
-    assert len(fused[0].means_N3) == 4000 and all(0.4 * 4000 < len(g.means_N3) < 0.6 * 4000 for g in fused[1:])  # z within 5 % of the wall: half
+    # the first file keeps all; the others lose the half within 5 % of the wall's depth (z in 9.5-10.5)
+    assert len(fused[0].means_N3) == 4000 and all(0.4 * 4000 < len(g.means_N3) < 0.6 * 4000 for g in fused[1:])
     once = merge_views(fused, 0.02)
     for chunk in (1, 5000, 10 ** 9):
         m = merge_photo_files(files, 0.02, {}, chunk=chunk, views=views, fusion=FusionConfig())

@@ -148,7 +148,8 @@ def add_fusion_options(p: argparse.ArgumentParser, d) -> None:
     g = p.add_argument_group("merged.ply fusion")
     g.add_argument("--fuse-tolerance", type=float, default=d.tolerance, metavar="REL",
                    help="drop a view's Gaussian where another view sees the same surface (the point within this "
-                        f"relative depth of that view's) with a finer pixel; 0 keeps every view's (default {d.tolerance})")
+                        "relative depth of that view's) with a finer pixel; 0 keeps every view's "
+                        f"(default {d.tolerance})")
     g.add_argument("--fuse-neighbours", type=int, default=d.neighbours, metavar="N",
                    help=f"the nearest views checked for each view (default {d.neighbours})")
 

@@ -41,5 +41,5 @@ def headline(r: dict) -> list[str]:
     s = r["splat"]
     said = f"splats input-view PSNR {s['input_view']['psnr']:.2f} dB"
     said += f"; held-out {s['heldout_view']['psnr']:.2f} dB" if s["heldout_view"] else ""
-    merged = s.get("merged_input_view")  # merged.ply, the file a viewer opens: every view's Gaussians together
+    merged = s.get("merged_input_view")  # merged.ply, the file a viewer opens: the views' Gaussians, fused
     return lines + [said + (f"; merged.ply at input views {merged['psnr']:.2f} dB" if merged else "")]

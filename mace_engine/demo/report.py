@@ -116,7 +116,7 @@ def write_report(out: Path, result: dict, loc_table: dict, capture, baseline_his
           "![routing](routing.png)", "", "![error CDF](error_cdf.png) ![error by expert](error_by_expert.png)", "",
           "## Gaussian splats (feed-forward head, frozen MACE localizer)", "",
           f"- input views: {_fmt(s['input_view'])}", f"- held-out views: {_fmt(s['heldout_view'])}",
-          f"- the merged scene (merged.ply, every view's Gaussians) at input views: "
+          f"- the merged scene (merged.ply, the views' Gaussians fused) at input views: "
           f"{_fmt(s.get('merged_input_view'))}; at held-out views: {_fmt(s.get('merged_heldout_view'))}",
           f"- {s['steps']} head steps in {s['train_s']:.0f} s; merged scene {s['n_gaussians']} Gaussians",
           f"- LPIPS: {s['lpips']}", *_baseline_lines(result.get("splat_baseline")), "", "photo | render | error x4 (input view, held-out view):", "",

@@ -3,9 +3,9 @@ split is turned into splats as ``mace localize --splat-head`` turns a photo (at 
 expert that localized it), then rendered
 - at its localized pose, against its photo: what the head reproduces of what it saw;
 - at its ground-truth pose: the same, moved by the localization error;
-and every frame (localized or not) is rendered *held out*, at its ground-truth pose, from the merge (fused, as `mace localize` fuses photos) of its
-``nearest`` other localized frames' splats (by ground-truth position and direction), as ``mace splat``
-scores its held-out views from their nearest mapping views. PSNR / SSIM over the whole frame at the map's
+and every frame (localized or not) is rendered *held out*, at its ground-truth pose, from the merge (fused
+only if ``mace localize`` would fuse them) of its ``nearest`` other localized frames' splats (by ground-truth
+position and direction), as ``mace splat`` scores its held-out views from their nearest mapping views. PSNR / SSIM over the whole frame at the map's
 working resolution, and the share of pixels the splats cover (alpha > 0.5)."""
 from __future__ import annotations
 

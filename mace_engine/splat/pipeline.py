@@ -83,7 +83,7 @@ def score(head: GaussianHead, views: list[SplatView], localizer: Localizer, capt
 
 @torch.no_grad()
 def score_merged(merged: Gaussians, views: list[SplatView], localizer: Localizer, capture: Capture, n: int) -> dict:
-    """What a viewer of merged.ply sees: the merged set (every view's Gaussians, one per voxel) rendered at
+    """What a viewer of merged.ply sees: the merged set (the views' Gaussians fused, then one per voxel) rendered at
     ``n`` input views and ``n`` held-out frames, at their ground-truth poses. Unlike the per-view scores, each
     view here also shows the other views' Gaussians, wherever their depths put them."""
     inputs = []
