@@ -90,9 +90,9 @@ def run(args: argparse.Namespace) -> int:
     merged = {}
     with contextlib.ExitStack() as stack:  # the PLYs' folder replaces the old one only once every photo is done
         tmp = stack.enter_context(atomic_dir(splat_dir)) if splat_dir is not None else None
-        rows, depths = localize_all(loc, args, head, tmp, splat_dir)
-        if depths:
-            merged = write_merged(tmp, splat_dir, rows, depths, splat_meta(loc), args, fusion)
+        rows, widths, depths = localize_all(loc, args, head, tmp, splat_dir, keep_depths=fusion.tolerance > 0)
+        if widths:
+            merged = write_merged(tmp, splat_dir, rows, widths, depths, splat_meta(loc), args, fusion)
     with atomic_file(args.out, "w") as f:
         json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
                                  "K in OpenCV pixel convention at the image file's resolution",
@@ -112,26 +112,28 @@ def splat_meta(loc) -> dict:
     return {k: v for k, v in {"unit": loc.map.scene.get("unit"), "up": loc.map.up}.items() if v}
 
 
-def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], depths: list[ViewDepth], meta: dict,
-                 args: argparse.Namespace, fusion: FusionConfig) -> dict:
-    """merged.ply from the photos' PLYs just written to ``tmp`` (``depths``: their photos' cameras and
-    depths, in the same order); the poses.json keys that name it."""
-    voxel = args.merge_voxel_px * float(np.median([d.pixel_width() for d in depths]))
+def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], widths: list[float], depths: list[ViewDepth],
+                 meta: dict, args: argparse.Namespace, fusion: FusionConfig) -> dict:
+    """merged.ply from the photos' PLYs just written to ``tmp`` (``widths``: their pixel widths at their median
+    depths; ``depths``: their cameras and depths when fusing, else empty; both in the files' order); the
+    poses.json keys that name it."""
+    voxel = args.merge_voxel_px * float(np.median(widths))
     files = [tmp / Path(r["splats"]).name for r in rows if "splats" in r]
-    s = merge_photo_files(files, voxel, meta, views=depths, fusion=fusion)
+    s = merge_photo_files(files, voxel, meta, views=depths or None, fusion=fusion)
     write_splats(tmp / MERGED_FILE, s)
     rel = os.path.relpath(splat_dir / MERGED_FILE, args.out.parent).replace(os.sep, "/")
     return {"merged_splats": rel, "merged_gaussians": len(s.opacities_N), "merge_voxel": voxel,
             "fuse_tolerance": fusion.tolerance}
 
 
-def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
-                 splat_dir: Path | None) -> tuple[list[dict], list[ViewDepth]]:
+def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_dir: Path | None,
+                 keep_depths: bool = False) -> tuple[list[dict], list[float], list[ViewDepth]]:
     """One poses.json row per photo; with a head, each localized photo's splats written into ``tmp`` (the
-    folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder, and each one's
-    camera and depth (for the merge), in the order of the files."""
+    folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder, and each one's pixel
+    width at its median depth (world units) and, with ``keep_depths`` (to fuse them), its camera and depth,
+    in the order of the files. Depths only when fusing: a depth map is 0.35 MB a photo at 360x240."""
     meta = splat_meta(loc)
-    rows, depths, used = [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
+    rows, widths, depths, used = [], [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
     with Progress("localize", len(args.images)) as bar:
         for i, path in enumerate(args.images):
             K, w, h = intrinsics_for(path, args)
@@ -144,12 +146,14 @@ def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None,
                 name = unique_name(path.stem, used)
                 splats, depth = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
                 write_splats(tmp / f"{name}.ply", splats)
-                depths.append(depth)
+                widths.append(depth.pixel_width())
+                if keep_depths:
+                    depths.append(depth)
                 row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)
-    return rows, depths
+    return rows, widths, depths
 
 
 def unique_name(stem: str, used: set[str]) -> str:
