@@ -85,8 +85,7 @@ def test_photo_files_fuse_then_merge_the_same_in_any_chunk(tmp_path):
     sees, whatever the chunk; the result is one fused merge of all the files."""
     from export.io import read_splats, write_splats
     from export.splats import SplatSet
-    from mace_engine.splat.fusion import keep
-    from mace_engine.splat.merge import from_splat_set, merge_views
+    from mace_engine.splat.merge import from_splat_set, merge_views, select
     from mace_engine.splat.photos import merge_photo_files
 
     rng = np.random.default_rng(1)
@@ -102,7 +101,7 @@ def test_photo_files_fuse_then_merge_the_same_in_any_chunk(tmp_path):
                                          rng.normal(size=(n, 1, 3)), {}))
     views = [view] * 4
     parts = [from_splat_set(read_splats(f)[0]) for f in files]
-    fused = [keep(g, ~seen_better_elsewhere(g.means_N3, j, views, FusionConfig())) for j, g in enumerate(parts)]
+    fused = [select(g, ~seen_better_elsewhere(g.means_N3, j, views, FusionConfig())) for j, g in enumerate(parts)]
     # the first file keeps all; the others lose the half within 5 % of the wall's depth (z in 9.5-10.5)
     assert len(fused[0].means_N3) == 4000 and all(0.4 * 4000 < len(g.means_N3) < 0.6 * 4000 for g in fused[1:])
     once = merge_views(fused, 0.02)

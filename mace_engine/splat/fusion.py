@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from mace_engine.render import Gaussians
+from mace_engine.splat.merge import select
 from mace_engine.splat.views import ViewDepth, nearest_poses
 
 
@@ -30,12 +31,12 @@ class FusionConfig:
 def seen_better_elsewhere(means_N3: torch.Tensor, j: int, views: list[ViewDepth], cfg: FusionConfig) -> torch.Tensor:
     """(N,) bool: which of view ``j``'s Gaussians (world-frame centres) another view of ``views`` sees with
     a finer pixel on the same surface. Ties go to the earlier view, so two identical views keep one copy."""
-    own = views[j]
-    R, t = own.c2w_44[:3, :3], own.c2w_44[:3, 3]
-    width_own_N = ((means_N3 - t) @ R)[:, 2] / own.K_33[0, 0]  # pixel width at the point, in view j
     drop_N = torch.zeros(len(means_N3), dtype=torch.bool)
     if cfg.tolerance <= 0:
         return drop_N
+    own = views[j]
+    R, t = own.c2w_44[:3, :3], own.c2w_44[:3, 3]
+    width_own_N = ((means_N3 - t) @ R)[:, 2] / own.K_33[0, 0]  # pixel width at the point, in view j
     for i in nearest_poses(own.c2w_44.numpy(), [v.c2w_44.numpy() for v in views], cfg.neighbours + 1):
         if i == j:
             continue
@@ -56,10 +57,9 @@ def seen_better_elsewhere(means_N3: torch.Tensor, j: int, views: list[ViewDepth]
     return drop_N
 
 
-def keep(g: Gaussians, mask_N: torch.Tensor) -> Gaussians:
-    return Gaussians(*(x[mask_N] for x in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
-
-
 def fuse_views(parts: list[Gaussians], views: list[ViewDepth], cfg: FusionConfig = FusionConfig()) -> list[Gaussians]:
-    """``parts[j]``: view ``j``'s Gaussians; each returned without those another view sees better."""
-    return [keep(g, ~seen_better_elsewhere(g.means_N3.detach(), j, views, cfg)) for j, g in enumerate(parts)]
+    """``parts[j]``: view ``j``'s Gaussians; each returned without those another view sees better (``parts``
+    itself when fusion is off: nothing to drop, nothing to copy)."""
+    if cfg.tolerance <= 0:
+        return parts
+    return [select(g, ~seen_better_elsewhere(g.means_N3.detach(), j, views, cfg)) for j, g in enumerate(parts)]

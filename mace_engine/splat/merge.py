@@ -35,13 +35,16 @@ def voxel_size_m(views, voxel_px: float) -> float:
     return voxel_px * median_depth / float(views[0].K_33[0, 0])
 
 
+def select(g: Gaussians, index) -> Gaussians:
+    """The Gaussians ``index`` (a boolean mask or indices) picks, every field alike."""
+    return Gaussians(*(t[index] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
+
+
 def merge_views(parts: list[Gaussians], voxel_m: float, min_opacity: float = 0.05) -> Gaussians:
     g = concat_gaussians([Gaussians(*(t.detach() for t in (p.means_N3, p.quats_N4, p.scales_N3, p.opacities_N,
                                                             p.sh_NK3))) for p in parts])
-    keep = g.opacities_N >= min_opacity
-    g = Gaussians(*(t[keep] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
+    g = select(g, g.opacities_N >= min_opacity)
     cells = torch.floor(g.means_N3 / voxel_m).long().numpy()
     order = np.argsort(-g.opacities_N.numpy(), kind="stable")  # most opaque first: np.unique keeps the first
     _, first = np.unique(cells[order], axis=0, return_index=True)
-    idx = torch.as_tensor(np.sort(order[first]))
-    return Gaussians(*(t[idx] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
+    return select(g, torch.as_tensor(np.sort(order[first])))

@@ -14,9 +14,9 @@ from mace_engine.data import Frame
 from mace_engine.errors import MaceError
 from mace_engine.localize.localizer import Localizer
 from mace_engine.progress import Progress
-from mace_engine.splat.fusion import FusionConfig, keep, seen_better_elsewhere
+from mace_engine.splat.fusion import FusionConfig, seen_better_elsewhere
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, head_from_state_dict
-from mace_engine.splat.merge import from_splat_set, merge_views, to_splat_set
+from mace_engine.splat.merge import from_splat_set, merge_views, select, to_splat_set
 from mace_engine.splat.train import view_gaussians
 from mace_engine.splat.views import ViewDepth, make_view
 
@@ -79,7 +79,7 @@ def merge_photo_files(files: list[Path], voxel: float, meta: dict | None = None,
     with Progress("merge photo splats", len(files)) as bar:
         for i, f in enumerate(files):
             g = from_splat_set(read_splats(f)[0])
-            pending.append(g if views is None else keep(g, ~seen_better_elsewhere(g.means_N3, i, views, fusion)))
+            pending.append(g if views is None else select(g, ~seen_better_elsewhere(g.means_N3, i, views, fusion)))
             n_pending += len(pending[-1].opacities_N)
             if n_pending >= chunk or i == len(files) - 1:
                 merged = merge_views(([] if merged is None else [merged]) + pending, voxel)
