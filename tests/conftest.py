@@ -47,8 +47,9 @@ def tiny_map(tiny_scene, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_splat_head(tiny_map, tiny_scene, tmp_path_factory) -> Path:
-    """``mace splat``'s output folder (with its gaussian_head.pt) for the tiny map, trained 15 s through the CLI,
-    on the scene without the generator's scene.json, as a user's capture comes (no recorded up axis)."""
+    """``mace splat``'s output folder (with its gaussian_head.pt) for the tiny map, trained 15 s through the CLI
+    and its merged.ply polished 15 s, on the scene without the generator's scene.json, as a user's capture comes
+    (no recorded up axis)."""
     import subprocess
     import sys
 
@@ -57,7 +58,8 @@ def tiny_splat_head(tiny_map, tiny_scene, tmp_path_factory) -> Path:
         (capture / split).symlink_to(tiny_scene / split, target_is_directory=True)
     out = tmp_path_factory.mktemp("splat") / "splats"
     r = subprocess.run([sys.executable, "-m", "mace_engine", "--progress", "none", "splat", str(tiny_map), str(capture),
-                        "-o", str(out), "--minutes", "0.25", "--views", "6", "--eval-views", "2"],
+                        "-o", str(out), "--minutes", "0.25", "--views", "6", "--eval-views", "2",
+                        "--polish-minutes", "0.25"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     return out

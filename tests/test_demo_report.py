@@ -47,6 +47,14 @@ def test_report_shows_the_tables_figures_and_paired_comparison(tmp_path):
     assert "`assets/scene.ply` (1.5 MB)" in md and "ok scene.blend: 3 cameras" in md
     for png in ("error_cdf.png", "error_by_expert.png", "psnr_vs_time.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"({png})" in md
+    # a polished merged.ply says so, with the fused merge's score before it
+    result["splat"]["polish"] = {"minutes": 5.0, "steps": 120, "s": 300.0,
+                                 "before": {"n_gaussians": 1300, "merged_input_view": {**view, "psnr": 16.0},
+                                            "merged_heldout_view": None}}
+    write_report(out, result, loc_table, _capture(tmp_path))
+    md = (out / "report.md").read_text()
+    assert ("fused, then polished for 120 steps in 300 s; before it, PSNR 16.00 dB, SSIM 0.910 (4 views) / n/a) at "
+            "input views: PSNR 17.50 dB") in md, md
     page = (out / "report.html").read_text()
     assert page.count("<table>") == 2 and '<img alt="error CDF" src="error_cdf.png"' in page
     assert "<td>MACE</td><td>ACE</td><td>2</td>" in page

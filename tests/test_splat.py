@@ -120,6 +120,10 @@ def test_splat_cli_writes_everything(tiny_splat_head):
     assert len(merged) == m["n_gaussians"] > 1000
     # fused first: each view loses what a neighbour sees with a finer pixel (2 % here: the tiny views overlap little)
     assert m["fusion"]["tolerance"] == 0.05 and m["n_gaussians"] <= m["fusion"]["kept"] < m["fusion"]["of"], m
+    # then polished against the mapping views: the file is what scored, better at the input views than before
+    p = m["polish"]
+    assert p["minutes"] == 0.25 and p["steps"] >= 1 and p["before"]["n_gaussians"] >= m["n_gaussians"], p
+    assert m["merged_input_view"]["psnr"] > p["before"]["merged_input_view"]["psnr"], (m, p)
     assert merged.meta["up"] == "+z", merged.meta  # so a glTF / USD export of it stands upright
     assert len(list((out / "views").glob("*.ply"))) >= 1
     from PIL import Image

@@ -9,7 +9,9 @@ from pathlib import Path
 from mace_engine.cli.common import add_fusion_options, add_read_options, fusion_config, read_options
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import load_capture
+from mace_engine.errors import MaceError
 from mace_engine.splat.pipeline import SplatJob, run_splat
+from mace_engine.splat.polish import PolishConfig, check_polish
 
 
 def register(sub) -> None:
@@ -24,6 +26,9 @@ def register(sub) -> None:
     p.add_argument("--views", type=int, default=SplatJob().max_views, help="mapping views used (evenly spaced)")
     p.add_argument("--eval-views", type=int, default=SplatJob().eval_views, help="input / held-out views scored")
     add_fusion_options(p, SplatJob().fusion)
+    p.add_argument("--polish-minutes", type=float, default=SplatJob().polish.minutes, metavar="M",
+                   help="then optimise merged.ply itself against the mapping views for M minutes (every Gaussian "
+                        f"parameter, as 3DGS does); 0 writes it as fused (default {SplatJob().polish.minutes})")
     add_pnp_options(p)
     add_read_options(p)
     p.set_defaults(func=run)
@@ -31,14 +36,30 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     fusion = fusion_config(args)  # a bad option fails before the capture is read
+    polish = polish_config(args.polish_minutes)
     capture = load_capture(args.data, read_options(args))
     job = SplatJob(train=dataclasses.replace(SplatJob().train, minutes=args.minutes), max_views=args.views,
-                   eval_views=args.eval_views, fusion=fusion)
+                   eval_views=args.eval_views, fusion=fusion, polish=polish)
     m = run_splat(localizer_from_args(args), capture, args.out, job)
     print(f"wrote {args.out}: {m['n_gaussians']} merged Gaussians; {m['steps']} steps in {m['train_s']:.0f} s; "
           f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}; merged.ply at input "
-          f"views {_fmt(m['merged_input_view'])}, at held-out views {_fmt(m['merged_heldout_view'])}")
+          f"views {_fmt(m['merged_input_view'])}, at held-out views {_fmt(m['merged_heldout_view'])}{_polish(m['polish'])}")
     return 0
+
+
+def polish_config(minutes: float) -> PolishConfig:
+    try:
+        return check_polish(dataclasses.replace(SplatJob().polish, minutes=minutes))
+    except ValueError as e:
+        raise MaceError(f"--polish-minutes: {e}") from None
+
+
+def _polish(p: dict) -> str:
+    if not p["steps"]:
+        return " (not polished)"
+    b = p["before"]
+    db = ["n/a" if b[k] is None else f"{b[k]['psnr']:.2f}" for k in ("merged_input_view", "merged_heldout_view")]
+    return f" (polished: {p['steps']} steps in {p['s']:.0f} s; before, {db[0]} / {db[1]} dB)"
 
 
 def _fmt(d: dict | None) -> str:

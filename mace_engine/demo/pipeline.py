@@ -26,6 +26,7 @@ from mace_engine.model.mapfile import load_map
 from mace_engine.precision import bf16_is_native, torch_cpu_capability
 from mace_engine.splat.merge import MERGED_FILE
 from mace_engine.splat.pipeline import SplatJob, evenly, mapping_views, run_splat
+from mace_engine.splat.polish import PolishConfig
 from mace_engine.splat.train import SplatConfig
 from mace_engine.splat.views import make_view
 from mace_engine.synth.generate import SynthConfig, generate
@@ -42,13 +43,15 @@ class DemoConfig:
     experts: int = 4
     iterations: int = TrainConfig().iterations
     splat_minutes: float = 10.0
+    polish_minutes: float = PolishConfig().minutes  # merged.ply optimised as a whole after the head's merge
     baseline_minutes: float = 10.0  # per-scene 3DGS from the same points (the PSNR-vs-time figure); 0 skips it
     splat_views: int = 96
     seed: int = 0
 
     @classmethod
     def quick(cls) -> "DemoConfig":
-        return cls(preset="tiny", experts=2, iterations=600, splat_minutes=1.0, baseline_minutes=1.0, splat_views=16)
+        return cls(preset="tiny", experts=2, iterations=600, splat_minutes=1.0, polish_minutes=1.0,
+                   baseline_minutes=1.0, splat_views=16)
 
 
 def localized_cameras(frames_result: list[dict], capture) -> list[CameraRecord]:
@@ -107,7 +110,8 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     t = time.time()
     m = load_map(mace_map)
     splat_dir = out / "splats"
-    job = SplatJob(train=SplatConfig(minutes=cfg.splat_minutes, seed=cfg.seed), max_views=cfg.splat_views)
+    job = SplatJob(train=SplatConfig(minutes=cfg.splat_minutes, seed=cfg.seed), max_views=cfg.splat_views,
+                   polish=PolishConfig(minutes=cfg.polish_minutes, seed=cfg.seed))
     loc = Localizer(m, encoder_from_info(m.encoder))
     views = mapping_views(loc, capture, job.max_views)
     splat_metrics = run_splat(loc, capture, splat_dir, job, views=views)

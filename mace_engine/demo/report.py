@@ -92,6 +92,15 @@ def _baseline_lines(b: dict | None) -> list[str]:
             f"held-out {held}"]
 
 
+def _polish_words(p: dict | None) -> str:
+    """How merged.ply was polished, and what it scored before (the fused merge as it was)."""
+    if not p or not p.get("steps"):
+        return ""
+    b = p["before"]
+    return (f", then polished for {p['steps']} steps in {p['s']:.0f} s; before it, "
+            f"{_fmt(b.get('merged_input_view'))} / {_fmt(b.get('merged_heldout_view'))}")
+
+
 def _fmt(d: dict | None) -> str:
     return "n/a" if not d else f"PSNR {d['psnr']:.2f} dB, SSIM {d['ssim']:.3f} ({d['n']} views)"
 
@@ -116,8 +125,8 @@ def write_report(out: Path, result: dict, loc_table: dict, capture, baseline_his
           "![routing](routing.png)", "", "![error CDF](error_cdf.png) ![error by expert](error_by_expert.png)", "",
           "## Gaussian splats (feed-forward head, frozen MACE localizer)", "",
           f"- input views: {_fmt(s['input_view'])}", f"- held-out views: {_fmt(s['heldout_view'])}",
-          f"- the merged scene (merged.ply, the views' Gaussians fused) at input views: "
-          f"{_fmt(s.get('merged_input_view'))}; at held-out views: {_fmt(s.get('merged_heldout_view'))}",
+          f"- the merged scene (merged.ply, the views' Gaussians fused{_polish_words(s.get('polish'))}) at input "
+          f"views: {_fmt(s.get('merged_input_view'))}; at held-out views: {_fmt(s.get('merged_heldout_view'))}",
           f"- {s['steps']} head steps in {s['train_s']:.0f} s; merged scene {s['n_gaussians']} Gaussians",
           f"- LPIPS: {s['lpips']}", *_baseline_lines(result.get("splat_baseline")), "", "photo | render | error x4 (input view, held-out view):", "",
           "![input](splats/input_view.png)", "", "![held-out](splats/heldout_view.png)", "",

@@ -36,9 +36,10 @@ def init_from_views(views: list[SplatView], voxel_m: float, stride: int = 2) -> 
     return merge_views(parts, voxel_m, min_opacity=0.0)
 
 
-def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig) -> tuple[Gaussians, list[dict]]:
+def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig,
+                   label: str = "3DGS baseline") -> tuple[Gaussians, list[dict]]:
     """Adam on means, quaternions, log scales, opacity logits and SH; learning rates in the spirit of the
-    reference (positions scaled by the scene's median footprint)."""
+    reference (positions scaled by the scene's median Gaussian scale). ``label``: the progress bar's."""
     means = init.means_N3.clone().requires_grad_(True)
     quats = init.quats_N4.clone().requires_grad_(True)
     log_s = torch.log(init.scales_N3).clone().requires_grad_(True)
@@ -55,9 +56,10 @@ def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig) ->
     def current() -> Gaussians:
         return Gaussians(means, quats, torch.exp(log_s), torch.sigmoid(logit_o), sh)
 
-    with Progress("3DGS baseline", int(budget)) as bar:
+    with Progress(label, int(budget)) as bar:
         while len(history) < cfg.max_steps and time.perf_counter() - t0 < budget:
-            frac = (time.perf_counter() - t0) / budget
+            # the one-cycle schedule runs over whichever budget ends first, the clock or the steps
+            frac = max((time.perf_counter() - t0) / budget, len(history) / cfg.max_steps)
             for g in opt.param_groups:
                 g["lr"] = g["base"] * one_cycle_lr(frac, cfg) / cfg.lr_max
             view = views[int(torch.randint(len(views), (1,), generator=gen))]

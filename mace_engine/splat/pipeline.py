@@ -1,5 +1,5 @@
-"""``mace splat``: mapping views -> trained Gaussian head -> per-view and merged splats, renders of input
-and held-out views, metrics. Held-out (test) frames are rendered from the Gaussians of their
+"""``mace splat``: mapping views -> trained Gaussian head -> per-view splats and merged.ply (the views fused,
+merged by voxel, then polished), renders of input and held-out views, metrics. Held-out (test) frames are rendered from the Gaussians of their
 ``nearest`` mapping views at their ground-truth poses."""
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from mace_engine.splat.fusion import FusionConfig, fuse_views
 from mace_engine.splat.merge import MERGED_FILE, concat_gaussians, merge_views, to_splat_set, voxel_size_m
 from mace_engine.splat.metrics import mean_scores, psnr, ssim
 from mace_engine.splat.photo_scores import render_score
+from mace_engine.splat.polish import PolishConfig, polish_merged
 from mace_engine.splat.train import SplatConfig, render_view, train_gaussian_head, view_gaussians
 from mace_engine.splat.views import SplatView, make_view, nearest_poses
 
@@ -42,6 +43,7 @@ class SplatJob:
     voxel_px: float = 1.0
     merged_eval_views: int = 4  # at most this many of those also score merged.ply (large: slow to render)
     fusion: FusionConfig = FusionConfig()  # before the voxel merge: each surface kept from the view seeing it best
+    polish: PolishConfig = PolishConfig()  # after it: the merged set optimised against the mapping views
 
 
 def evenly(items: list, n: int) -> list:
@@ -101,6 +103,17 @@ def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussia
             "of": sum(len(g.opacities_N) for g in parts)}
 
 
+def polished(merged: Gaussians, views: list[SplatView], cfg: PolishConfig, scores) -> tuple[Gaussians, dict]:
+    """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, Gaussians before and
+    after, and ``scores(merged)`` before polishing (``merged_*`` in metrics.json are after)."""
+    if cfg.minutes <= 0:
+        return merged, {**dataclasses.asdict(cfg), "steps": 0}
+    before = {"n_gaussians": len(merged.opacities_N), **scores(merged)}
+    out, history = polish_merged(merged, views, cfg)
+    return out, {**dataclasses.asdict(cfg), "steps": len(history), "s": history[-1]["t_s"] if history else 0.0,
+                 "before": before}
+
+
 def mapping_views(localizer: Localizer, capture: Capture, max_views: int) -> list[SplatView]:
     """``max_views`` evenly spaced mapping frames as splat views (photo, features, localizer points)."""
     frames = evenly(capture.split("train"), max_views)
@@ -129,13 +142,15 @@ def run_splat(localizer: Localizer, capture: Capture, out_dir: Path, job: SplatJ
             write_splats(tmp / "views" / f"{Path(v.name).stem}.ply", to_splat_set(g, meta))
         voxel = voxel_size_m(views, job.voxel_px)
         fused = fuse_views(parts, [v.depth_view() for v in views], job.fusion)
-        merged = merge_views(fused, voxel)
+        n_scored = min(job.eval_views, job.merged_eval_views)
+        merged, polish = polished(merge_views(fused, voxel), views, job.polish,
+                                  lambda g: score_merged(g, views, localizer, capture, n_scored))
         write_splats(tmp / MERGED_FILE, to_splat_set(merged, meta))
-        metrics.update(score_merged(merged, views, localizer, capture, min(job.eval_views, job.merged_eval_views)))
+        metrics.update(score_merged(merged, views, localizer, capture, n_scored))
         metrics.update({"train_s": history[-1]["t_s"] if history else 0.0, "steps": len(history),
                         "n_gaussians": len(merged.opacities_N), "n_gaussians_per_view": int(parts[0].opacities_N.numel()),
                         "views": len(views), "voxel_m": voxel, "fusion": fusion_counts(job.fusion, parts, fused),
-                        "total_s": time.perf_counter() - t_start,
+                        "polish": polish, "total_s": time.perf_counter() - t_start,
                         "lpips": "unavailable (needs backbone weights; none can be downloaded here)"})
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1))
         (tmp / "history.json").write_text(json.dumps(history))

@@ -1,0 +1,48 @@
+"""Polishing merged.ply: minutes of per-scene 3DGS optimisation (every Gaussian parameter, the baseline's
+optimiser and rasterizer) of the fused, merged set against the mapping views the head was trained on.
+
+Why: each view's Gaussians render their own photo well (35-45 dB), but merged.ply, every view's Gaussians
+together, only at 13-17 dB: whichever view's layer is in front shows, and no view's colours were fitted to
+be seen with the others'. Optimising the merged set itself fits exactly that. It starts from the head's
+Gaussians, not from the photo's pixels, so minutes are enough to gain several dB; densification is not
+implemented (nor needed: every pixel of every view already has a Gaussian)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from mace_engine.render import Gaussians
+from mace_engine.splat.baseline import optimise_scene
+from mace_engine.splat.merge import select
+from mace_engine.splat.train import SplatConfig
+from mace_engine.splat.views import SplatView
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    minutes: float = 5.0  # wall-clock budget; 0 writes the merged set as fused
+    max_steps: int = 1_000_000  # a step renders one view; whichever of the two limits comes first
+    ssim_lambda: float = 0.2  # loss (1 - λ)·MSE + λ·D-SSIM, as the head's
+    min_opacity: float = 0.05  # pruned afterwards, as the merge prunes (nearly invisible, still in the file)
+    seed: int = 0  # which view each step renders
+
+
+def check_polish(cfg: PolishConfig) -> PolishConfig:
+    if not (cfg.minutes >= 0 and math.isfinite(cfg.minutes)):  # NaN and inf included
+        raise ValueError(f"the polish budget must be 0 or more minutes, got {cfg.minutes}")
+    return cfg
+
+
+def polish_merged(merged: Gaussians, views: list[SplatView], cfg: PolishConfig) -> tuple[Gaussians, list[dict]]:
+    """``merged`` (world frame) optimised for ``cfg.minutes`` against ``views`` (their photos at their
+    poses), then the Gaussians below ``cfg.min_opacity`` dropped. Returns ``(gaussians, history)``, the
+    history as the baseline's (``[{"t_s", "step", "loss", "psnr"}]``); ``merged`` itself when the budget
+    is 0."""
+    if cfg.minutes <= 0 or cfg.max_steps <= 0 or len(merged.opacities_N) == 0:
+        return merged, []
+    g, history = optimise_scene(merged, views, SplatConfig(minutes=cfg.minutes, max_steps=cfg.max_steps,
+                                                           ssim_lambda=cfg.ssim_lambda, seed=cfg.seed),
+                                label="polish merged.ply")
+    # Adam moves the quaternions off the unit sphere (the rasterizer normalises them); the files want unit ones
+    g = Gaussians(g.means_N3, g.quats_N4 / g.quats_N4.norm(dim=-1, keepdim=True), g.scales_N3, g.opacities_N, g.sh_NK3)
+    return select(g, g.opacities_N >= cfg.min_opacity), history
