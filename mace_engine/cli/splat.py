@@ -17,8 +17,10 @@ from mace_engine.splat.polish import PolishConfig, check_polish
 def register(sub) -> None:
     p = sub.add_parser("splat", help="feed-forward Gaussian splats from a map and its capture",
                        description="Train the Gaussian head (frozen localizer) for --minutes on the capture's "
-                                   "mapping views; write merged.ply, views/*.ply, input_view.png and "
-                                   "heldout_view.png (photo | render | error x4), metrics.json, history.json.")
+                                   "mapping views; fuse and merge the views' Gaussians into merged.ply, then "
+                                   "polish it against the views for --polish-minutes; write merged.ply, "
+                                   "views/*.ply, input_view.png and heldout_view.png (photo | render | error x4), "
+                                   "metrics.json, history.json.")
     p.add_argument("map", type=Path)
     p.add_argument("data", type=Path)
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder (replaced atomically)")

@@ -1,6 +1,6 @@
 """``mace splat``: mapping views -> trained Gaussian head -> per-view splats and merged.ply (the views fused,
-merged by voxel, then polished), renders of input and held-out views, metrics. Held-out (test) frames are rendered from the Gaussians of their
-``nearest`` mapping views at their ground-truth poses."""
+merged by voxel, then polished), renders of input and held-out views, metrics. Held-out (test) frames are
+rendered from the Gaussians of their ``nearest`` mapping views at their ground-truth poses."""
 from __future__ import annotations
 
 import dataclasses
@@ -104,8 +104,8 @@ def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussia
 
 
 def polished(merged: Gaussians, views: list[SplatView], cfg: PolishConfig, scores) -> tuple[Gaussians, dict]:
-    """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, Gaussians before and
-    after, and ``scores(merged)`` before polishing (``merged_*`` in metrics.json are after)."""
+    """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, and the merged set's
+    Gaussians and ``scores(merged)`` before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
     if cfg.minutes <= 0:
         return merged, {**dataclasses.asdict(cfg), "steps": 0}
     before = {"n_gaussians": len(merged.opacities_N), **scores(merged)}
