@@ -9,6 +9,7 @@ import sys
 import pytest
 import torch
 
+from export.sh import C0
 from mace_engine.render import Gaussians
 from mace_engine.splat.metrics import psnr
 from mace_engine.splat.polish import PolishConfig, check_polish, polish_merged
@@ -29,7 +30,7 @@ def wall(colour: bool) -> Gaussians:
     rgb_N3 = torch.stack([0.5 + 0.15 * torch.sin(2.0 * means_N3[:, 0]), 0.5 + 0.15 * torch.cos(1.5 * means_N3[:, 1]),
                           torch.full((n,), 0.4)], -1) if colour else torch.full((n, 3), 0.5)
     return Gaussians(means_N3, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.full((n, 3), 0.15),
-                     torch.full((n,), 0.9), ((rgb_N3 - 0.5) / 0.28209479177387814)[:, None])
+                     torch.full((n,), 0.9), ((rgb_N3 - 0.5) / C0)[:, None])
 
 
 def view_at(x: float, truth: Gaussians) -> SplatView:

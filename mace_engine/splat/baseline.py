@@ -39,7 +39,8 @@ def init_from_views(views: list[SplatView], voxel_m: float, stride: int = 2) -> 
 def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig,
                    label: str = "3DGS baseline") -> tuple[Gaussians, list[dict]]:
     """Adam on means, quaternions, log scales, opacity logits and SH; learning rates in the spirit of the
-    reference (positions scaled by the scene's median Gaussian scale). ``label``: the progress bar's."""
+    reference (positions scaled by the scene's median Gaussian scale). ``label``: the progress bar's. The
+    quaternions come back unit length."""
     means = init.means_N3.clone().requires_grad_(True)
     quats = init.quats_N4.clone().requires_grad_(True)
     log_s = torch.log(init.scales_N3).clone().requires_grad_(True)
@@ -73,4 +74,6 @@ def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig,
                             "psnr": psnr(out.image_HW3.detach(), target)})
             bar.update_to(min(int(history[-1]["t_s"]), int(budget)))
     g = current()
-    return Gaussians(*(t.detach() for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3))), history
+    # Adam moves the quaternions off the unit sphere (the rasterizer normalises them); splat files want unit ones
+    unit_quats = g.quats_N4 / g.quats_N4.norm(dim=-1, keepdim=True)
+    return Gaussians(*(t.detach() for t in (g.means_N3, unit_quats, g.scales_N3, g.opacities_N, g.sh_NK3))), history

@@ -106,7 +106,7 @@ def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussia
 def polished(merged: Gaussians, views: list[SplatView], cfg: PolishConfig, scores) -> tuple[Gaussians, dict]:
     """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, and the merged set's
     Gaussians and ``scores(merged)`` before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
-    if cfg.minutes <= 0:
+    if not cfg.runs:
         return merged, {**dataclasses.asdict(cfg), "steps": 0}
     before = {"n_gaussians": len(merged.opacities_N), **scores(merged)}
     out, history = polish_merged(merged, views, cfg)

@@ -27,6 +27,11 @@ class PolishConfig:
     min_opacity: float = 0.05  # pruned afterwards, as the merge prunes (nearly invisible, still in the file)
     seed: int = 0  # which view each step renders
 
+    @property
+    def runs(self) -> bool:
+        """Whether there is any budget to polish with (both limits above 0)."""
+        return self.minutes > 0 and self.max_steps > 0
+
 
 def check_polish(cfg: PolishConfig) -> PolishConfig:
     if not (cfg.minutes >= 0 and math.isfinite(cfg.minutes)):  # NaN and inf included
@@ -36,14 +41,12 @@ def check_polish(cfg: PolishConfig) -> PolishConfig:
 
 def polish_merged(merged: Gaussians, views: list[SplatView], cfg: PolishConfig) -> tuple[Gaussians, list[dict]]:
     """``merged`` (world frame) optimised for ``cfg.minutes`` against ``views`` (their photos at their
-    poses), then the Gaussians below ``cfg.min_opacity`` dropped. Returns ``(gaussians, history)``, the
-    history as the baseline's (``[{"t_s", "step", "loss", "psnr"}]``); ``merged`` itself when the budget
-    is 0."""
-    if cfg.minutes <= 0 or cfg.max_steps <= 0 or len(merged.opacities_N) == 0:
+    poses), then the Gaussians below ``cfg.min_opacity`` dropped (quaternions unit length). Returns ``(gaussians, history)``, the
+    history as the baseline's (``[{"t_s", "step", "loss", "psnr"}]``); ``merged`` itself when there is no
+    budget (``cfg.runs``)."""
+    if not cfg.runs or len(merged.opacities_N) == 0:
         return merged, []
     g, history = optimise_scene(merged, views, SplatConfig(minutes=cfg.minutes, max_steps=cfg.max_steps,
                                                            ssim_lambda=cfg.ssim_lambda, seed=cfg.seed),
                                 label="polish merged.ply")
-    # Adam moves the quaternions off the unit sphere (the rasterizer normalises them); the files want unit ones
-    g = Gaussians(g.means_N3, g.quats_N4 / g.quats_N4.norm(dim=-1, keepdim=True), g.scales_N3, g.opacities_N, g.sh_NK3)
     return select(g, g.opacities_N >= cfg.min_opacity), history
