@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from mace_engine.render import Gaussians, render
-from mace_engine.render.composite import ALPHA_MAX, T_MIN, composite
+from mace_engine.render.composite import ALPHA_MAX, T_MIN, composite, fused_composite
 from mace_engine.render.projection import LOW_PASS_PX2, covariance_3d, project
+from mace_engine.render import rasterize as rasterize_module
+from mace_engine.render.rasterize import bin_tiles, contributing, ellipse_box_min, tile_pixels
 
 
 def scene(n=200, seed=0, dtype=torch.float64, degree=1):
@@ -30,9 +32,15 @@ def camera(W=48, H=40, dtype=torch.float64):
     return c2w, K, W, H
 
 
-@pytest.mark.parametrize("tile", [8, 16])
-def test_tiled_matches_dense_values_and_gradients(tile):
+@pytest.mark.parametrize("tile,opaque", [(8, False), (16, False), (4, True)])
+def test_tiled_matches_dense_values_and_gradients(tile, opaque, monkeypatch):
+    """``opaque``: opacities 0.95-1, so alphas hit the 0.99 cap and pixels stop at T_MIN, and pairs are
+    pruned before the backward however short the lists (the threshold is set to 0)."""
     g = scene()
+    if opaque:
+        monkeypatch.setattr(rasterize_module, "PRUNE_MIN_LIST", 0)
+        g.opacities_N = 0.95 + 0.05 * torch.rand(len(g.opacities_N), generator=torch.Generator().manual_seed(5),
+                                                 dtype=torch.float64)
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
         p.requires_grad_(True)
@@ -51,6 +59,72 @@ def test_tiled_matches_dense_values_and_gradients(tile):
     torch.testing.assert_close(a.alpha_HW, b.alpha_HW, atol=1e-12, rtol=0)
     for x, y in zip(ga, gb):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-9)
+
+
+def test_fused_composite_matches_autograd():
+    """The hand-written backward against autograd through the same forward, on padded groups with capped
+    alphas and pixels that reach T_MIN."""
+    gen = torch.Generator().manual_seed(7)
+    B, P, G = 3, 5, 40
+    pix = torch.rand(B, P, 2, generator=gen, dtype=torch.float64) * 4
+    means = torch.rand(B, G, 2, generator=gen, dtype=torch.float64) * 4
+    conics = torch.stack([torch.rand(B, G, generator=gen, dtype=torch.float64) + 0.3,
+                          0.2 * torch.rand(B, G, generator=gen, dtype=torch.float64) - 0.1,
+                          torch.rand(B, G, generator=gen, dtype=torch.float64) + 0.3], -1)
+    opac = torch.rand(B, G, generator=gen, dtype=torch.float64) * 0.3 + 0.7
+    opac[:, :3] = 1.0  # capped at 0.99 where the Gaussian peaks
+    colors = torch.rand(B, G, 3, generator=gen, dtype=torch.float64)
+    present = torch.arange(G)[None, :] < torch.tensor([[G], [G - 7], [12]])
+    inputs = [t.clone().requires_grad_(True) for t in (means, conics, opac, colors)]
+    wc = torch.randn(B, P, 3, generator=gen, dtype=torch.float64)
+    wT = torch.randn(B, P, generator=gen, dtype=torch.float64)
+    results = []
+    for fn in (composite, fused_composite):
+        col, T = fn(pix, *inputs[:3], inputs[3], present)
+        results.append((col, T, torch.autograd.grad((col * wc).sum() + (T * wT).sum(), inputs)))
+    (ca, Ta, ga), (cb, Tb, gb) = results
+    assert (Ta < 10 * T_MIN).any()  # some pixels ran out of transmittance
+    torch.testing.assert_close(cb, ca, atol=1e-14, rtol=0)
+    torch.testing.assert_close(Tb, Ta, atol=1e-14, rtol=0)
+    for x, y in zip(gb, ga):
+        torch.testing.assert_close(x, y, atol=1e-11, rtol=1e-9)
+    assert all(float(x.abs().sum()) > 0 for x in gb)
+
+
+def test_binning_drops_pairs_that_draw_nothing():
+    """The ellipse-box test and the pruning pass shrink the lists; every pair they drop draws nothing."""
+    g = scene(n=400)
+    g.opacities_N = g.opacities_N * 0 + 0.98
+    c2w, K, W, H = camera(W=64, H=48)
+    w2c = torch.linalg.inv(c2w)
+    p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K, W, H)
+    square = bin_tiles(p.means2d_N2, p.radii_N, p.depths_N, p.valid_N, H, W, 4)
+    ellipse = bin_tiles(p.means2d_N2, p.radii_N, p.depths_N, p.valid_N, H, W, 4, p.conics_N3, g.opacities_N)
+    pix = tile_pixels(H, W, 4, torch.float64)
+    drawn = contributing(*square, pix, p.means2d_N2, p.conics_N3, g.opacities_N, 8_000_000)
+    assert len(drawn[0]) < len(ellipse[0]) < len(square[0])
+    # the pairs drawn are the same whichever list the pruning starts from, in the same order
+    for x, y in zip(drawn, contributing(*ellipse, pix, p.means2d_N2, p.conics_N3, g.opacities_N, 8_000_000)):
+        assert torch.equal(x, y)
+
+
+def test_ellipse_box_min_is_the_least_over_the_box():
+    gen = torch.Generator().manual_seed(2)
+    n = 500
+    lo = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 12 - 8
+    size = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 4
+    L = torch.randn(n, 2, 2, generator=gen, dtype=torch.float64)
+    conic = L @ L.transpose(1, 2) + 0.05 * torch.eye(2, dtype=torch.float64)
+    conics = torch.stack([conic[:, 0, 0], conic[:, 0, 1], conic[:, 1, 1]], -1)
+    got = ellipse_box_min(lo[:, 0], lo[:, 0] + size[:, 0], lo[:, 1], lo[:, 1] + size[:, 1], conics)
+    s = torch.linspace(0, 1, 201, dtype=torch.float64)
+    dx = lo[:, 0, None, None] + size[:, 0, None, None] * s[None, :, None]
+    dy = lo[:, 1, None, None] + size[:, 1, None, None] * s[None, None, :]
+    a, b, c = (conics[:, i, None, None] for i in range(3))
+    brute = (a * dx * dx + 2 * b * dx * dy + c * dy * dy).flatten(1).min(1).values
+    assert (got <= brute + 1e-12).all()  # never above the least (so the binning never drops a drawn pair)
+    torch.testing.assert_close(got, brute, atol=0.05, rtol=0.01)  # and as tight as the sampling can tell
+    assert (got == 0).any() and (got > 1).any()
 
 
 def test_gradcheck_float64():
@@ -111,3 +185,26 @@ def test_splat_lands_on_its_pixel_and_behind_camera_is_culled():
     v, u = np.unravel_index(int(o.alpha_HW.argmax()), o.alpha_HW.shape)
     assert (u, v) == (10, 7) and o.alpha_HW.max().item() == pytest.approx(0.9 * 1.0, abs=1e-9)
     assert o.depth_HW[7, 10].item() == pytest.approx(0.9 * 4.0)
+
+
+def test_bench_raster_times_both_paths(tmp_path):
+    """``mace bench raster`` on a small case: plain and fast rows side by side (it checks they draw the same
+    image); a malformed list is refused, naming the option."""
+    import json
+
+    from mace_engine.cli.main import build_parser
+    from mace_engine.errors import MaceError
+
+    parser = build_parser()
+    out = tmp_path / "raster.json"
+    args = parser.parse_args(["bench", "raster", "--resolutions", "40x32", "--layers", "1,4", "--reps", "1",
+                              "--json", str(out), "--markdown", str(tmp_path / "raster.md")])
+    assert args.func(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["layers"], r["path"]) for r in rows] == [(1, "plain"), (1, "fast"), (4, "plain"), (4, "fast")]
+    assert rows[3]["gaussians"] == 4 * 40 * 32 and all(rows[i]["speedup_vs_plain"] > 0 for i in (1, 3))
+    assert "speedup_vs_plain" in (tmp_path / "raster.md").read_text()
+    for bad in (["--resolutions", "320"], ["--layers", "1,zero"], ["--tiles", "0"]):
+        args = parser.parse_args(["bench", "raster", *bad])
+        with pytest.raises(MaceError, match=bad[0]):
+            args.func(args)

@@ -1,8 +1,12 @@
-"""``mace bench raster``: forward + backward time of the CPU rasterizer with one Gaussian per pixel (the
-splat head's output density), at several resolutions, float32, in one run.
+"""``mace bench raster``: forward + backward time of the CPU rasterizer, float32, in one run: the fast
+path (ellipse binning, pruning, hand-written backward) against the plain one (3-sigma squares, every
+pair composited, autograd's backward), which draws the same image.
 
-The scene: every pixel back-projected onto a slanted wall 4..8 m away, each Gaussian about a pixel and a
-half wide (the head's footprint), opacity 0.7, random colours; the loss is an L1 to a random image."""
+The scenes: every pixel back-projected onto a slanted wall 4..8 m away, each Gaussian about a pixel and a
+half wide (the head's footprint), random colours; the loss is an L1 to a random image.
+- 1 layer, opacity 0.7: one Gaussian per pixel, the splat head's output for one view.
+- 8 layers 5 cm apart, opacity 0.97: about what a merged, fused scene puts behind each pixel (the fox's
+  merged.ply: 1.1M Gaussians for a 427x240 view, median opacity 0.97), the set ``mace splat`` polishes."""
 from __future__ import annotations
 
 import platform
@@ -13,25 +17,31 @@ import torch
 from mace_engine.render import Gaussians, render
 
 RESOLUTIONS = ((160, 120), (320, 240), (640, 480))
+LAYERS = (1, 8)
 
 
-def wall_scene(width: int, height: int, seed: int = 0):
+def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1):
     g = torch.Generator().manual_seed(seed)
     f = 0.8 * width
     K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij")
-    z = 4.0 + 4.0 * u / width  # slanted wall
-    x, y = (u - K[0, 2]) / f * z, (v - K[1, 2]) / f * z
-    means = torch.stack([x, y, z], -1).reshape(-1, 3)
+    parts = []
+    for layer in range(layers):
+        # later layers sit behind and half a pixel off, so their footprints interleave
+        uu, vv = u + 0.5 * (layer % 2), v + 0.5 * ((layer // 2) % 2)
+        z = 4.0 + 4.0 * uu / width + 0.05 * layer  # slanted wall
+        parts.append(torch.stack([(uu - K[0, 2]) / f * z, (vv - K[1, 2]) / f * z, z], -1).reshape(-1, 3))
+    means = torch.cat(parts)
     n = means.shape[0]
-    scales = (0.75 * z.reshape(-1, 1) / f).repeat(1, 3) * (0.8 + 0.4 * torch.rand(n, 3, generator=g))
+    scales = (0.75 * means[:, 2:3] / f).repeat(1, 3) * (0.8 + 0.4 * torch.rand(n, 3, generator=g))
     quats = torch.randn(n, 4, generator=g)
     sh = torch.randn(n, 1, 3, generator=g) * 0.5
-    return Gaussians(means, quats, scales, torch.full((n,), 0.7), sh), K, torch.rand(height, width, 3, generator=g)
+    opacity = 0.7 if layers == 1 else 0.97
+    return Gaussians(means, quats, scales, torch.full((n,), opacity), sh), K, torch.rand(height, width, 3, generator=g)
 
 
-def time_step(width: int, height: int, reps: int = 3, tile: int = 16) -> dict:
-    g, K, target = wall_scene(width, height)
+def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int = 1, fast: bool = True) -> dict:
+    g, K, target = wall_scene(width, height, layers=layers)
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
         p.requires_grad_(True)
@@ -39,29 +49,56 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 16) -> dict:
 
     def step():
         t0 = time.perf_counter()
-        out = render(g, c2w, K, width, height, tile=tile)
+        out = render(g, c2w, K, width, height, tile=tile, fast=fast)
         loss = (out.image_HW3 - target).abs().mean()
         t1 = time.perf_counter()
         loss.backward()
         t2 = time.perf_counter()
         for p in params:
             p.grad = None
-        return t1 - t0, t2 - t1
+        return t1 - t0, t2 - t1, loss.item()
 
     step()  # warm-up
-    fw, bw = zip(*[step() for _ in range(reps)])
-    return {"width": width, "height": height, "gaussians": width * height, "tile": tile,
-            "forward_s": min(fw), "backward_s": min(bw), "total_s": min(a + b for a, b in zip(fw, bw))}
+    fw, bw, loss = zip(*[step() for _ in range(reps)])
+    return {"width": width, "height": height, "layers": layers, "gaussians": len(g.opacities_N), "tile": tile,
+            "path": "fast" if fast else "plain", "forward_s": min(fw), "backward_s": min(bw),
+            "total_s": min(a + b for a, b in zip(fw, bw)), "loss": loss[0]}
 
 
-def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4, 8, 16), reps: int = 3) -> dict:
-    rows = [time_step(w, h, reps, t) for (w, h) in resolutions for t in tiles]
-    base = next((r for r in rows if (r["width"], r["height"]) == (320, 240) and r["tile"] == 4), rows[0])
+#: The plain path keeps every (pixel, splat) intermediate for autograd: 6.1 GB for 614k Gaussians at 320x240
+#: (8 layers), and 640x480 with 8 layers (2.5M) was killed for memory on a 24 GB machine. Above this, only
+#: the fast path runs.
+PLAIN_MAX_GAUSSIANS = 1_000_000
+
+
+def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: int = 3,
+                     plain_max_gaussians: int = PLAIN_MAX_GAUSSIANS) -> dict:
+    rows = []
+    for (w, h) in resolutions:
+        for n in layers:
+            for t in tiles:
+                fast = time_step(w, h, reps, t, n, fast=True)
+                if fast["gaussians"] > plain_max_gaussians:
+                    rows += [{"width": w, "height": h, "layers": n, "gaussians": fast["gaussians"], "tile": t,
+                              "path": "plain (not run: memory)"}, fast]
+                    continue
+                plain = time_step(w, h, reps, t, n, fast=False)
+                if abs(plain["loss"] - fast["loss"]) > 1e-5 * max(1.0, abs(plain["loss"])):
+                    raise AssertionError(f"fast and plain paths disagree at {w}x{h}, {n} layers, tile {t}: "
+                                         f"loss {fast['loss']} vs {plain['loss']}")
+                fast["speedup_vs_plain"] = plain["total_s"] / fast["total_s"]
+                rows += [plain, fast]
+    base = next((r for r in rows if (r["width"], r["height"], r["layers"], r["path"]) == (320, 240, 1, "fast")
+                 and r["tile"] == 4), rows[0])
     for r in rows:
-        r["vs_320x240_t4"] = r["total_s"] / base["total_s"]
+        if "total_s" in r:
+            r["vs_320x240_1_layer_fast"] = r["total_s"] / base["total_s"]
     return {"rows": rows, "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor(),
-            "notes": ["one Gaussian per pixel; forward + backward of an L1 loss, best of "
-                      f"{reps}; target for 320x240: <= 1.0 s"]}
+            "notes": [f"forward + backward of an L1 loss, best of {reps}; both paths in this one run draw the same "
+                      "image (the loss is checked); target for 320x240, 1 layer: <= 1.0 s",
+                      f"the plain path is not run above {plain_max_gaussians:,} Gaussians (its autograd "
+                      "intermediates outgrow memory)"]}
 
 
-COLUMNS = ["width", "height", "gaussians", "tile", "forward_s", "backward_s", "total_s", "vs_320x240_t4"]
+COLUMNS = ["width", "height", "layers", "gaussians", "tile", "path", "forward_s", "backward_s", "total_s",
+           "speedup_vs_plain", "vs_320x240_1_layer_fast"]

@@ -71,9 +71,12 @@ def register(sub) -> None:
     k.add_argument("--stride", type=int, default=2, help="every N-th photo of each folder (default 2)")
     _outputs(k)
     k.set_defaults(func=run_keypoints)
-    r = bsub.add_parser("raster", help="CPU rasterizer forward + backward, one Gaussian per pixel")
+    r = bsub.add_parser("raster", help="CPU rasterizer forward + backward: the fast path against the plain one, "
+                                       "on 1 and 8 layers of Gaussians per pixel")
     r.add_argument("--reps", type=int, default=3)
-    r.add_argument("--tiles", default="4,8,16", help="tile sizes to compare")
+    r.add_argument("--tiles", default="4", help="tile sizes to compare (default 4, the engine's)")
+    r.add_argument("--layers", default="1,8", help="Gaussians behind each pixel, per scene (default 1,8)")
+    r.add_argument("--resolutions", default="160x120,320x240,640x480", help="WxH list")
     _outputs(r)
     r.set_defaults(func=run_raster)
 
@@ -130,9 +133,29 @@ def run_keypoints(args: argparse.Namespace) -> int:
 def run_raster(args: argparse.Namespace) -> int:
     from mace_engine.bench.raster_speed import COLUMNS, run_raster_bench
 
-    data = run_raster_bench(tiles=tuple(int(t) for t in args.tiles.split(",")), reps=args.reps)
+    data = run_raster_bench(resolutions=_int_list("--resolutions", args.resolutions, per_item=2),
+                            tiles=_int_list("--tiles", args.tiles), layers=_int_list("--layers", args.layers),
+                            reps=_int_list("--reps", str(args.reps))[0])
     print(write_report(data, COLUMNS, args.json, args.markdown, "CPU Gaussian rasterizer, forward + backward"))
     return 0
+
+
+def _int_list(option: str, text: str, per_item: int = 1) -> tuple:
+    """"4,8" -> (4, 8); with ``per_item=2``, "320x240,640x480" -> ((320, 240), (640, 480)). Positive only."""
+    from mace_engine.errors import MaceError
+
+    items = []
+    for item in text.split(","):
+        parts = item.strip().split("x")
+        try:
+            values = tuple(int(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != per_item or min(values) < 1:
+            shape = "WxH" if per_item == 2 else "a positive integer"
+            raise MaceError(f"{option}: {item.strip()!r} is not {shape} (give a comma-separated list)")
+        items.append(values if per_item > 1 else values[0])
+    return tuple(items)
 
 
 def run_localization(args: argparse.Namespace) -> int:

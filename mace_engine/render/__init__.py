@@ -1,8 +1,9 @@
 """Differentiable 3D Gaussian splatting on the CPU, in pure PyTorch.
 
 ``projection`` (EWA splatting of 3D covariances), ``sh`` (view-dependent colour), ``rasterize`` (tiled,
-depth-sorted front-to-back alpha compositing, the fast path), ``reference`` (the same maths over every
-pixel x every Gaussian, for tests), ``gaussians`` (the one-call ``render``).
+depth-sorted front-to-back alpha compositing, the fast path), ``composite`` (the compositing maths: plain
+autograd, and the same with a hand-written backward), ``reference`` (the same maths over every pixel x every
+Gaussian, for tests), ``gaussians`` (the one-call ``render``).
 """
 from mace_engine.render.gaussians import Gaussians, RenderOutput, render
 

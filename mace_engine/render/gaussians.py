@@ -33,9 +33,11 @@ class RenderOutput:
 
 
 def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
-           background_3: torch.Tensor | None = None, tile: int = 4, dense: bool = False) -> RenderOutput:
+           background_3: torch.Tensor | None = None, tile: int = 4, dense: bool = False,
+           fast: bool = True) -> RenderOutput:
     """Render with camera-to-world ``c2w_44`` (OpenCV axes) and ``K_33`` (OpenCV pixels) at width x height.
-    ``dense=True`` uses the reference rasterizer (tests)."""
+    ``dense=True`` uses the reference rasterizer (tests); ``fast=False`` the tiled path without its
+    pruning and hand-written backward (benchmarks)."""
     dtype = g.means_N3.dtype
     c2w = c2w_44.to(dtype)
     R, t = c2w[:3, :3], c2w[:3, 3]
@@ -48,7 +50,7 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
         out, alpha = rasterize_dense(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.valid_N, height, width)
     else:
         out, alpha = rasterize(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.radii_N, p.valid_N,
-                               height, width, tile=tile)
+                               height, width, tile=tile, fast=fast)
     image = out[..., :3]
     if background_3 is not None:
         image = image + (1 - alpha)[..., None] * background_3.to(dtype)

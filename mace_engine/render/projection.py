@@ -57,11 +57,12 @@ def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Ten
     ty = (cam_N3[:, 1] / zs).clamp(-1.3 * (cy + 0.5) / fy, 1.3 * (height - 0.5 - cy) / fy) * zs
     zero = torch.zeros_like(zs)
     J_N23 = torch.stack([fx / zs, zero, -fx * tx / (zs * zs), zero, fy / zs, -fy * ty / (zs * zs)], -1).reshape(-1, 2, 3)
-    T_N23 = J_N23 @ R
-    cov2d = T_N23 @ covariance_3d(quats_N4, scales_N3) @ T_N23.transpose(1, 2)
-    a = cov2d[:, 0, 0] + LOW_PASS_PX2
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + LOW_PASS_PX2
+    # J R Sigma R^T J^T = (J R M)(J R M)^T with M = rot(q) diag(s): one small batched product, not three
+    TM_N23 = (J_N23 @ R) @ (quat_to_rotmat(quats_N4) * scales_N3[:, None, :])
+    row0, row1 = TM_N23[:, 0], TM_N23[:, 1]
+    a = (row0 * row0).sum(-1) + LOW_PASS_PX2
+    b = (row0 * row1).sum(-1)
+    c = (row1 * row1).sum(-1) + LOW_PASS_PX2
     det = a * c - b * b
     valid = valid & (det > 0)
     det = torch.where(valid, det, torch.ones_like(det))

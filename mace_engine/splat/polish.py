@@ -4,8 +4,8 @@ optimiser and rasterizer) of the fused, merged set against the mapping views the
 Why: each view's Gaussians render their own photo well (35-45 dB), but merged.ply, every view's Gaussians
 together, only at 13-17 dB: whichever view's layer is in front shows, and no view's colours were fitted to
 be seen with the others'. Optimising the merged set itself fits exactly that. It starts from the head's
-Gaussians, not from the photos' pixels, so every step counts: on 2 CPU cores 5 minutes gain about 3 dB on a
-small scene (the fountain, 196k Gaussians, 187 steps) but 0.4 dB on a big one (the fox, 1.1M, 53 steps).
+Gaussians, not from the photos' pixels, so every step counts: on 2 CPU cores 5 minutes gain about 3.4 dB on
+a small scene (the fountain, 196k Gaussians, 219 steps) but 0.8 dB on a big one (the fox, 1.1M, 94 steps).
 Densification is not implemented: every pixel of every view already has a Gaussian."""
 from __future__ import annotations
 
