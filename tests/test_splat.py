@@ -296,7 +296,42 @@ def test_photo_splats_refuse_a_bad_head_and_a_folder_they_would_replace(tiny_map
     r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, "--splat-dir", tiny_splat_head)
     assert r.returncode != 0 and "give another --splat-dir" in r.stderr, r.stderr
     assert sorted(p.name for p in tiny_splat_head.iterdir()) == before and not out.exists()
-    for bad in (["--fuse-tolerance", "-0.1"], ["--fuse-tolerance", "nan"], ["--fuse-neighbours", "0"]):
+    for bad in (["--fuse-tolerance", "-0.1"], ["--fuse-tolerance", "nan"], ["--fuse-neighbours", "0"],
+                ["--polish-minutes", "-1"], ["--polish-minutes", "inf"]):
         r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, *bad)
         assert r.returncode != 0 and bad[0] in r.stderr and "Traceback" not in r.stderr, (bad, r.stderr)
+    r = _localize(tiny_map, images, out, "--polish-minutes", "1")  # nothing to polish without splats
+    assert r.returncode != 0 and "--splat-head" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not out.exists()
+
+
+def test_localize_polishes_the_photos_merge_when_asked(tiny_map, tiny_scene, tiny_splat_head, tmp_path):
+    """``mace localize --splat-head --polish-minutes M``: the photos' merged.ply optimised against the photos
+    at their localized poses; poses.json records it, and the file as written scores what the record says,
+    above the merge before polishing. Without the option nothing is polished (the default stays feed-forward)."""
+    from mace_engine.data import Frame
+    from mace_engine.data.images import load_frame_image
+    from mace_engine.splat.merge import from_splat_set
+
+    images = sorted((tiny_scene / "test" / "rgb").iterdir())[:3]
+    out = tmp_path / "polished" / "poses.json"
+    r = _localize(tiny_map, images, out, "--splat-head", tiny_splat_head, "--polish-minutes", "0.2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    poses = json.loads(out.read_text())
+    p, localized = poses["polish"], [f for f in poses["frames"] if f["localized"]]
+    assert len(localized) >= 2 and p["photos"] == len(localized) and p["minutes"] == 0.2 and p["steps"] >= 5, p
+    assert p["psnr_after"] > p["psnr_before"] + 0.5, p
+    assert "polished" in r.stdout and f"{p['psnr_after']:.2f} dB" in r.stdout, r.stdout
+    merged = from_splat_set(read_splats(out.parent / poses["merged_splats"])[0])
+    assert len(merged.opacities_N) == poses["merged_gaussians"] <= p["n_before"]
+    scores = []
+    for f in localized:  # up to 4 photos are scored: here every localized one
+        frame = Frame(f["name"], "test", Path(f["image"]), f["width"], f["height"], np.array(f["K"]), np.eye(4))
+        img, K = load_frame_image(frame, 120)
+        c2w = torch.as_tensor(np.array(f["c2w"]), dtype=torch.float32)
+        o = render(merged, c2w, torch.as_tensor(K, dtype=torch.float32), 160, 120)
+        scores.append(psnr(o.image_HW3.clamp(0, 1), torch.as_tensor(img, dtype=torch.float32) / 255))
+    assert abs(np.mean(scores) - p["psnr_after"]) < 0.05, (scores, p)
+    plain = tmp_path / "plain" / "poses.json"
+    assert _localize(tiny_map, images, plain, "--splat-head", tiny_splat_head).returncode == 0
+    assert json.loads(plain.read_text())["polish"]["steps"] == 0

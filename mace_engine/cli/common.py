@@ -162,3 +162,21 @@ def fusion_config(args: argparse.Namespace):
     if args.fuse_neighbours < 1:
         raise MaceError(f"--fuse-neighbours must be 1 or more, got {args.fuse_neighbours}")
     return FusionConfig(tolerance=args.fuse_tolerance, neighbours=args.fuse_neighbours)
+
+
+def add_polish_option(p: argparse.ArgumentParser, default_minutes: float, what: str, note: str = "") -> None:
+    """``--polish-minutes``: how long merged.ply is optimised against ``what`` (``mace splat``: the mapping
+    views; ``mace localize --splat-head``: the localized photos)."""
+    p.add_argument("--polish-minutes", type=float, default=default_minutes, metavar="M",
+                   help=f"optimise merged.ply against {what} for M minutes (every Gaussian parameter, as 3DGS "
+                        f"does); 0 writes it as merged (default {default_minutes:g}){note}")
+
+
+def polish_config(args: argparse.Namespace):
+    """The ``PolishConfig`` for ``--polish-minutes``, refused (naming the option) if negative, NaN or inf."""
+    from mace_engine.splat.polish import PolishConfig, check_polish
+
+    try:
+        return check_polish(PolishConfig(minutes=args.polish_minutes))
+    except ValueError as e:
+        raise MaceError(f"--polish-minutes: {e}") from None

@@ -12,7 +12,7 @@ import numpy as np
 from export.conventions import centred_intrinsics
 from export.io import write_splats
 from mace_engine.atomic import atomic_dir, atomic_file
-from mace_engine.cli.common import add_fusion_options, fusion_config
+from mace_engine.cli.common import add_fusion_options, add_polish_option, fusion_config, polish_config
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import Frame
 from mace_engine.data.exif import exif_focal_px
@@ -22,8 +22,9 @@ from mace_engine.errors import MaceError
 from mace_engine.progress import Progress, emit
 from mace_engine.splat.fusion import FusionConfig
 from mace_engine.splat.merge import MERGED_FILE
-from mace_engine.splat.photos import PHOTO_FUSION, load_head, merge_photo_files, photo_splats
-from mace_engine.splat.views import ViewDepth
+from mace_engine.splat.photos import PHOTO_FUSION, load_head, merge_photo_files, photo_splats, polish_photo_merge
+from mace_engine.splat.polish import PolishConfig
+from mace_engine.splat.views import SplatView, ViewDepth
 
 
 def register(sub) -> None:
@@ -46,6 +47,7 @@ def register(sub) -> None:
                    help="merged.ply keeps one Gaussian per voxel this many pixel widths wide at the photos' "
                         "median depth (as `mace splat` merges its views)")
     add_fusion_options(p, PHOTO_FUSION)
+    add_polish_option(p, 0.0, "the localized photos", "; opt-in, as it takes minutes; needs --splat-head")
     add_pnp_options(p)
     p.set_defaults(func=run)
 
@@ -87,12 +89,16 @@ def run(args: argparse.Namespace) -> int:
     if head is not None and args.merge_voxel_px <= 0:
         raise MaceError(f"--merge-voxel-px must be positive, got {args.merge_voxel_px}")
     fusion = fusion_config(args)
+    polish = polish_config(args)
+    if polish.runs and head is None:
+        raise MaceError("--polish-minutes polishes the photos' merged.ply: give --splat-head too")
     merged = {}
     with contextlib.ExitStack() as stack:  # the PLYs' folder replaces the old one only once every photo is done
         tmp = stack.enter_context(atomic_dir(splat_dir)) if splat_dir is not None else None
-        rows, widths, depths = localize_all(loc, args, head, tmp, splat_dir, keep_depths=fusion.tolerance > 0)
+        rows, widths, depths, views = localize_all(loc, args, head, tmp, splat_dir, keep_depths=fusion.tolerance > 0,
+                                                   keep_views=polish.runs)
         if widths:
-            merged = write_merged(tmp, splat_dir, rows, widths, depths, splat_meta(loc), args, fusion)
+            merged = write_merged(tmp, splat_dir, rows, widths, depths, splat_meta(loc), args, fusion, views, polish)
     with atomic_file(args.out, "w") as f:
         json.dump({"convention": "c2w camera-to-world, OpenCV camera axes (x right, y down, z forward); "
                                  "K in OpenCV pixel convention at the image file's resolution",
@@ -102,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     said = f"{n_ok}/{len(rows)} localized; wrote {args.out}"
     if head is not None:
         said += f" and {sum('splats' in r for r in rows)} photo splats in {splat_dir}"
-        said += f" ({merged['merged_gaussians']} Gaussians in {MERGED_FILE})" if merged else ""
+        said += f" ({merged['merged_gaussians']} Gaussians in {MERGED_FILE}{_polished(merged)})" if merged else ""
     print(said)
     return 0
 
@@ -113,27 +119,40 @@ def splat_meta(loc) -> dict:
 
 
 def write_merged(tmp: Path, splat_dir: Path, rows: list[dict], widths: list[float], depths: list[ViewDepth],
-                 meta: dict, args: argparse.Namespace, fusion: FusionConfig) -> dict:
+                 meta: dict, args: argparse.Namespace, fusion: FusionConfig, views: list[SplatView] = (),
+                 polish: PolishConfig = PolishConfig(minutes=0.0)) -> dict:
     """merged.ply from the photos' PLYs just written to ``tmp`` (``widths``: their pixel widths at their median
-    depths; ``depths``: their cameras and depths when fusing, else empty; both in the files' order); the
-    poses.json keys that name it."""
+    depths; ``depths``: their cameras and depths when fusing, else empty; ``views``: the photos, to polish
+    the merge against; all in the files' order); the poses.json keys that name it."""
     voxel = args.merge_voxel_px * float(np.median(widths))
     files = [tmp / Path(r["splats"]).name for r in rows if "splats" in r]
     s = merge_photo_files(files, voxel, meta, views=depths or None, fusion=fusion)
+    s, polished = polish_photo_merge(s, list(views), polish)
     write_splats(tmp / MERGED_FILE, s)
     rel = os.path.relpath(splat_dir / MERGED_FILE, args.out.parent).replace(os.sep, "/")
     return {"merged_splats": rel, "merged_gaussians": len(s.opacities_N), "merge_voxel": voxel,
-            "fuse_tolerance": fusion.tolerance}
+            "fuse_tolerance": fusion.tolerance, "polish": polished}
+
+
+def _polished(merged: dict) -> str:
+    p = merged["polish"]
+    if not p["steps"]:
+        return ""
+    return (f", polished {p['steps']} steps in {p['s']:.0f} s: {p['psnr_before']:.2f} -> {p['psnr_after']:.2f} dB "
+            f"at the photos")
 
 
 def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_dir: Path | None,
-                 keep_depths: bool = False) -> tuple[list[dict], list[float], list[ViewDepth]]:
+                 keep_depths: bool = False, keep_views: bool = False):
     """One poses.json row per photo; with a head, each localized photo's splats written into ``tmp`` (the
     folder that becomes ``splat_dir``), its row naming the file relative to OUT's folder, and each one's pixel
-    width at its median depth (world units) and, with ``keep_depths`` (to fuse them), its camera and depth,
-    in the order of the files. Depths only when fusing: a depth map is 0.35 MB a photo at 360x240."""
+    width at its median depth (world units), with ``keep_depths`` (to fuse them) its camera and depth, and
+    with ``keep_views`` (to polish the merge) the photo as a view, in the order of the files. Returns
+    ``(rows, widths, depths, views)``. Depths and views only when needed: a depth map is 0.35 MB a photo at
+    360x240, a view about 2 MB."""
     meta = splat_meta(loc)
-    rows, widths, depths, used = [], [], [], {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
+    rows, widths, depths, views = [], [], [], []
+    used = {Path(MERGED_FILE).stem}  # a photo named merged.jpg gets merged_2.ply
     with Progress("localize", len(args.images)) as bar:
         for i, path in enumerate(args.images):
             K, w, h = intrinsics_for(path, args)
@@ -144,16 +163,18 @@ def localize_all(loc, args: argparse.Namespace, head, tmp: Path | None, splat_di
                    **res.to_dict(), "K": K.tolist(), "width": w, "height": h}
             if head is not None and res.pnp.localized:
                 name = unique_name(path.stem, used)
-                splats, depth = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
+                splats, view = photo_splats(head, loc, frame, res.pnp.c2w_44, res.expert, meta, res.feats_Chw)
                 write_splats(tmp / f"{name}.ply", splats)
-                widths.append(depth.pixel_width())
+                widths.append(view.pixel_width())
                 if keep_depths:
-                    depths.append(depth)
+                    depths.append(view.depth_view())
+                if keep_views:
+                    views.append(view)
                 row["splats"] = os.path.relpath(splat_dir / f"{name}.ply", args.out.parent).replace(os.sep, "/")
             rows.append(row)
             emit("result", **{k: row[k] for k in ("name", "status", "inliers", "expert")})
             bar.update_to(i + 1)
-    return rows, widths, depths
+    return rows, widths, depths, views
 
 
 def unique_name(stem: str, used: set[str]) -> str:

@@ -6,12 +6,11 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from mace_engine.cli.common import add_fusion_options, add_read_options, fusion_config, read_options
+from mace_engine.cli.common import (add_fusion_options, add_polish_option, add_read_options, fusion_config,
+                                    polish_config, read_options)
 from mace_engine.cli.evaluate import add_pnp_options, localizer_from_args
 from mace_engine.data import load_capture
-from mace_engine.errors import MaceError
 from mace_engine.splat.pipeline import SplatJob, run_splat
-from mace_engine.splat.polish import PolishConfig, check_polish
 
 
 def register(sub) -> None:
@@ -28,9 +27,7 @@ def register(sub) -> None:
     p.add_argument("--views", type=int, default=SplatJob().max_views, help="mapping views used (evenly spaced)")
     p.add_argument("--eval-views", type=int, default=SplatJob().eval_views, help="input / held-out views scored")
     add_fusion_options(p, SplatJob().fusion)
-    p.add_argument("--polish-minutes", type=float, default=SplatJob().polish.minutes, metavar="M",
-                   help="then optimise merged.ply itself against the mapping views for M minutes (every Gaussian "
-                        f"parameter, as 3DGS does); 0 writes it as fused (default {SplatJob().polish.minutes})")
+    add_polish_option(p, SplatJob().polish.minutes, "the mapping views")
     add_pnp_options(p)
     add_read_options(p)
     p.set_defaults(func=run)
@@ -38,7 +35,7 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     fusion = fusion_config(args)  # a bad option fails before the capture is read
-    polish = polish_config(args.polish_minutes)
+    polish = polish_config(args)
     capture = load_capture(args.data, read_options(args))
     job = SplatJob(train=dataclasses.replace(SplatJob().train, minutes=args.minutes), max_views=args.views,
                    eval_views=args.eval_views, fusion=fusion, polish=polish)
@@ -47,13 +44,6 @@ def run(args: argparse.Namespace) -> int:
           f"input views {_fmt(m['input_view'])}; held-out views {_fmt(m['heldout_view'])}; merged.ply at input "
           f"views {_fmt(m['merged_input_view'])}, at held-out views {_fmt(m['merged_heldout_view'])}{_polish(m['polish'])}")
     return 0
-
-
-def polish_config(minutes: float) -> PolishConfig:
-    try:
-        return check_polish(dataclasses.replace(SplatJob().polish, minutes=minutes))
-    except ValueError as e:
-        raise MaceError(f"--polish-minutes: {e}") from None
 
 
 def _polish(p: dict) -> str:

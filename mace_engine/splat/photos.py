@@ -1,8 +1,10 @@
 """Splats of new photos: the Gaussian head ``mace splat`` trained, run on a localized photo at its localized
 pose (``mace localize --splat-head``). Feed-forward, so a photo becomes one Gaussian per pixel (at the map's
-working resolution) in a fraction of a second, in the map's world frame: no per-scene optimisation."""
+working resolution) in a fraction of a second, in the map's world frame: no per-scene optimisation, unless
+the photos' merged.ply is polished against them (``--polish-minutes``, opt-in)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +19,10 @@ from mace_engine.progress import Progress
 from mace_engine.splat.fusion import FusionConfig, seen_better_elsewhere
 from mace_engine.splat.head import HEAD_FILE, GaussianHead, head_from_state_dict
 from mace_engine.splat.merge import from_splat_set, merge_views, select, to_splat_set
-from mace_engine.splat.train import view_gaussians
-from mace_engine.splat.views import ViewDepth, make_view
+from mace_engine.splat.metrics import psnr
+from mace_engine.splat.polish import PolishConfig, polish_merged
+from mace_engine.splat.train import render_view, view_gaussians
+from mace_engine.splat.views import SplatView, ViewDepth, make_view
 
 
 # Photos are fused only when asked (``--fuse-tolerance``): a few photos metres apart have no other photo to fill
@@ -51,15 +55,40 @@ def load_head(path: Path, channels: int | None = None) -> GaussianHead:
 
 @torch.no_grad()
 def photo_splats(head: GaussianHead, localizer: Localizer, frame: Frame, c2w_44: np.ndarray, expert: int,
-                 meta: dict | None = None, feats_Chw: torch.Tensor | None = None) -> tuple[SplatSet, ViewDepth]:
+                 meta: dict | None = None, feats_Chw: torch.Tensor | None = None) -> tuple[SplatSet, SplatView]:
     """One Gaussian per working-resolution pixel of ``frame``'s photo: centres on each pixel's ray at the
     depth of ``expert``'s scene coordinates, seen from ``c2w_44`` (camera-to-world, OpenCV axes, the pose
     that localized it); appearance and shape from the head. World frame of the map; ``meta`` goes into the
-    file (unit, up). Also the photo's camera and depth, which ``merge_photo_files`` fuses the photos by
-    (and whose pixel width scales its voxel). ``feats_Chw``: the photo's encoder features from localizing
-    it (``LocalizeResult.feats_Chw``), so the encoder does not run twice."""
+    file (unit, up). Also the photo as a view: its camera and depth (``depth_view()``), which
+    ``merge_photo_files`` fuses the photos by and whose pixel width scales its voxel, and its photo, which
+    ``polish_photo_merge`` fits the merge to. ``feats_Chw``: the photo's encoder features from localizing it
+    (``LocalizeResult.feats_Chw``), so the encoder does not run twice."""
     view = make_view(localizer, frame, c2w_44, expert=expert, feats_Chw=feats_Chw)
-    return to_splat_set(view_gaussians(head, view), meta), view.depth_view()
+    return to_splat_set(view_gaussians(head, view), meta), view
+
+
+def polish_photo_merge(merged: SplatSet, views: list[SplatView], cfg: PolishConfig,
+                       scored: int = 4) -> tuple[SplatSet, dict]:
+    """The photos' merged set optimised against the photos themselves at their localized poses
+    (``polish_merged``; opt-in, since it takes minutes where the rest takes a fraction of a second a photo),
+    and poses.json's record of it: settings, steps, seconds, and the mean PSNR (dB) of the set rendered at up
+    to ``scored`` of the photos (evenly spaced) before and after. There are no held-out photos: this fits
+    the set to the photos given, as ``mace splat`` fits its to the mapping views."""
+    record = {**dataclasses.asdict(cfg), "steps": 0}
+    if not cfg.runs or not views:
+        return merged, record
+    sample = [views[i] for i in np.linspace(0, len(views) - 1, min(scored, len(views))).round().astype(int)]
+    g = from_splat_set(merged)
+    before = _mean_psnr(g, sample)
+    out, history = polish_merged(g, views, cfg)
+    record.update(steps=len(history), s=history[-1]["t_s"] if history else 0.0, photos=len(views),
+                  psnr_before=before, psnr_after=_mean_psnr(out, sample), n_before=len(g.opacities_N))
+    return to_splat_set(out, merged.meta), record
+
+
+@torch.no_grad()
+def _mean_psnr(g, views: list[SplatView]) -> float:
+    return float(np.mean([psnr(render_view(g, v).image_HW3.clamp(0, 1), v.image_3HW.permute(1, 2, 0)) for v in views]))
 
 
 @torch.no_grad()
