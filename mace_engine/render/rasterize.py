@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from mace_engine.render.composite import composite, fused_composite, splat_alphas
+from mace_engine.render.composite import ALPHA_MIN, composite, fused_composite, splat_alphas
 from mace_engine.render.projection import CUTOFF_SIGMA
 
 
@@ -60,7 +60,8 @@ def bin_tiles(means2d_N2: torch.Tensor, radii_N: torch.Tensor, depths_N: torch.T
             ex = ey = radii_N[ids].float()
         else:
             # the visible ellipse, a*dx^2 + 2b*dx*dy + c*dy^2 <= reach: its bounding box, not the 3-sigma square
-            reach = (2 * torch.log(255 * opacities_N[ids].float().clamp_min(1e-30))).clamp_max(CUTOFF_SIGMA ** 2)
+            # alpha = opacity * exp(-maha^2 / 2) >= ALPHA_MIN, and the 3-sigma cut-off
+            reach = (2 * torch.log(opacities_N[ids].float().clamp_min(1e-30) / ALPHA_MIN)).clamp_max(CUTOFF_SIGMA ** 2)
             conic = conics_N3[ids].float()
             det = (conic[:, 0] * conic[:, 2] - conic[:, 1] ** 2).clamp_min(1e-30)
             ex = torch.sqrt(reach * conic[:, 2] / det) * 1.001 + 1e-3  # margins: rounding never drops a drawn pair
@@ -145,10 +146,10 @@ def rasterize(means2d_N2, conics_N3, opacities_N, colors_NC, depths_N, radii_N, 
     else:
         tile_id, splat = bin_tiles(means2d_N2, radii_N, depths_N, valid_N, height, width, tile)
     needs_grad = any(t.requires_grad for t in (means2d_N2, conics_N3, opacities_N, colors_NC))
-    busy_tiles = max(1, int(torch.unique_consecutive(tile_id).numel()))
-    if fast and torch.is_grad_enabled() and needs_grad and len(tile_id) > PRUNE_MIN_LIST * busy_tiles:
-        # worth a pass of its own only when a backward follows and the lists are long: it then runs on the
-        # pruned lists
+    # worth a pass of its own only when a backward follows and the lists are long: it then runs on the
+    # pruned lists
+    if (fast and torch.is_grad_enabled() and needs_grad
+            and len(tile_id) > PRUNE_MIN_LIST * max(1, int(torch.unique_consecutive(tile_id).numel()))):
         tile_id, splat = contributing(tile_id, splat, tiles_pix, means2d_N2, conics_N3, opacities_N, chunk_entries)
     counts = torch.bincount(tile_id, minlength=tw * th)
     out_color = torch.zeros(th * tw, tile * tile, C, dtype=dtype)

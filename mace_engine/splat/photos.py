@@ -77,7 +77,9 @@ def polish_photo_merge(merged: SplatSet, views: list[SplatView], cfg: PolishConf
     record = {**dataclasses.asdict(cfg), "steps": 0}
     if not cfg.runs or not views:
         return merged, record
-    sample = [views[i] for i in np.linspace(0, len(views) - 1, min(scored, len(views))).round().astype(int)]
+    from mace_engine.splat.pipeline import evenly  # here: pipeline imports this module (via photo_scores)
+
+    sample = evenly(views, scored)
     g = from_splat_set(merged)
     before = _mean_psnr(g, sample)
     out, history = polish_merged(g, views, cfg)
