@@ -2,13 +2,14 @@
 
     blender -b -P export_scene.py -- --map scene.mace --images DIR --splats S.ply --out OUT \\
         --formats ply,glb,usdz [--blend OUT/scene.blend] [--focal F | --intrinsics K.txt] \\
-        [--splat-head SPLAT_DIR [--photo-splats each]]
+        [--splat-head SPLAT_DIR [--photo-splats each | --polish-minutes M]]
     python export_scene.py ...          (the same, where bpy is the installed module)
 
 Photos: the engine's types (.bmp .jpeg .jpg .png .tif .tiff .webp); without --focal / --intrinsics each
 photo's EXIF focal length gives K. --splat-head (the folder `mace splat` wrote) also turns each localized photo
 into Gaussian splats (one per pixel, at its localized pose), which join the scene and the exports: one object
-with the overlaps merged (``--photo-splats each``: one object per photo). Uses the
+with the overlaps merged (``--photo-splats each``: one object per photo), optimised against the photos for M
+minutes with ``--polish-minutes M`` (default 0: as merged). Uses the
 add-on's own code paths (mace_blender, export/). The engine (torch) runs as a subprocess: --engine-python,
 else $MACE_ENGINE_PYTHON, else this repository's .venv, else this Python.
 The scene: run on Blender's startup file (no .blend opened), it starts empty (no default cube, light,
@@ -40,6 +41,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--photo-splats", choices=("merged", "each"), default="merged",
                    help="with --splat-head: the photos' splats as one object with overlaps merged (merged.ply), or "
                         "one object per photo (default: merged)")
+    p.add_argument("--polish-minutes", type=float, default=0.0, metavar="M",
+                   help="with --splat-head: optimise the photos' merged splats against the photos at their "
+                        "localized poses for M minutes (`mace localize --polish-minutes`; default 0: as merged)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--formats", default="ply,glb,usdz", help="comma-separated: ply,glb,gltf,usda,usdc,usdz")
     p.add_argument("--up", default="auto", help="engine world up axis for glTF/USD (auto, +z, -y, ...)")
@@ -72,6 +76,9 @@ def run(args: argparse.Namespace) -> str:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     notes = []
+    if args.polish_minutes and not (args.splat_head and args.photo_splats == "merged"):
+        raise SystemExit("--polish-minutes polishes the photos' merged splats: give --splat-head (and not "
+                         "--photo-splats each)")
     if args.map or args.images:
         if not (args.map and args.images):
             raise SystemExit("--map and --images go together")
@@ -82,7 +89,8 @@ def run(args: argparse.Namespace) -> str:
             raise SystemExit(f"{args.images}: no photos in it ({' / '.join(jobs.PHOTO_SUFFIXES)})")
         job, poses = jobs.start_localize(engine_python(args.engine_python), args.map, images, args.focal,
                                          args.intrinsics, str(out / "poses.json"),
-                                         splat_head=str(Path(args.splat_head).resolve()) if args.splat_head else None)
+                                         splat_head=str(Path(args.splat_head).resolve()) if args.splat_head else None,
+                                         polish_minutes=args.polish_minutes)
         if job.wait() != "done":
             raise SystemExit(f"localization failed: {job.error()}")
         recs, paths, up = jobs.read_localized(poses)
@@ -92,7 +100,9 @@ def run(args: argparse.Namespace) -> str:
         if splatted:
             merged = jobs.merged_photo_splats(poses) if args.photo_splats == "merged" else None
             splats_bpy.import_photo_splats(splatted, upright=args.upright, merged=merged)
-            notes.append(f"{len(splatted)} photos splatted" + (" (merged)" if merged else ""))
+            polished = jobs.photo_polish(poses) if merged else None
+            notes.append(f"{len(splatted)} photos splatted" + (" (merged)" if merged else "")
+                         + (f", {jobs.polish_line(polished)}" if polished else ""))
     elif args.splat_head:
         raise SystemExit("--splat-head needs --map and --images (it splats the localized photos)")
     if args.splats:

@@ -28,12 +28,16 @@ def photos_in(folder: str | Path) -> list[str]:
 
 def start_localize(python: str, map_path: str, images: list[str], focal: float | None = None,
                    intrinsics: str | None = None, out: str | None = None, fallback: int = 0,
-                   splat_head: str | None = None) -> tuple[EngineJob, str]:
+                   splat_head: str | None = None, polish_minutes: float = 0.0) -> tuple[EngineJob, str]:
     """``mace localize`` in the background; returns the job and the poses.json it will write (in a temporary
     folder unless ``out`` is given: call ``discard_output`` once it is read). ``fallback``: experts tried after
     the routed one on a photo it does not localize (``mace localize --fallback``). ``splat_head``: a Gaussian
     head (``mace splat``'s folder or gaussian_head.pt) that also turns each localized photo into splats
-    (``photo_splats`` lists them)."""
+    (``photo_splats`` lists them). ``polish_minutes``: with a head, the photos' merged.ply is then optimised
+    against the photos for that long (``mace localize --polish-minutes``; ``photo_polish`` reads the record);
+    0 leaves it as merged."""
+    if polish_minutes and not splat_head:
+        raise ValueError("polishing the photos' merged splats needs a splat head")
     if out is None:
         folder = tempfile.mkdtemp(prefix="mace-localize-")
         _TEMP_DIRS.add(folder)
@@ -47,6 +51,8 @@ def start_localize(python: str, map_path: str, images: list[str], focal: float |
         args += ["--fallback", str(int(fallback))]
     if splat_head:
         args += ["--splat-head", splat_head]
+    if polish_minutes:
+        args += ["--polish-minutes", repr(float(polish_minutes))]
     return EngineJob(python, args), out
 
 
@@ -83,6 +89,19 @@ def merged_photo_splats(poses_json: str) -> str | None:
     data = json.loads(Path(poses_json).read_text())
     rel = data.get("merged_splats") if isinstance(data, dict) else None
     return str(Path(poses_json).parent / rel) if rel else None
+
+
+def photo_polish(poses_json: str) -> dict | None:
+    """poses.json's record of polishing the photos' merged.ply (steps, seconds ``s``, ``psnr_before`` /
+    ``psnr_after`` in dB at up to 4 of the photos); None when it was not polished."""
+    data = json.loads(Path(poses_json).read_text())
+    rec = data.get("polish") if isinstance(data, dict) else None
+    return rec if rec and rec.get("steps") else None
+
+
+def polish_line(rec: dict) -> str:
+    """The panel's short account of a ``photo_polish`` record."""
+    return f"polished {rec['steps']} steps: {rec['psnr_before']:.1f} -> {rec['psnr_after']:.1f} dB"
 
 
 def start_map_info(python: str, map_path: str, cameras: bool = False) -> EngineJob:

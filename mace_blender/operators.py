@@ -122,12 +122,15 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         props = context.scene.mace
         images = [os.path.join(self.directory, f.name) for f in self.files if f.name] or [self.filepath]
+        head = bpy.path.abspath(props.splat_head) or None
+        polish = head is not None and props.photo_splats == "MERGED"  # the polish fits merged.ply only
         try:
             job, out = jobs.start_localize(_python(context), bpy.path.abspath(props.map_path), images,
                                            focal=props.focal if not props.intrinsics_path else None,
                                            intrinsics=bpy.path.abspath(props.intrinsics_path) or None,
                                            fallback=props.fallback,
-                                           splat_head=bpy.path.abspath(props.splat_head) or None)
+                                           splat_head=head,
+                                           polish_minutes=props.polish_minutes if polish else 0.0)
         except OSError as e:
             self.report({"ERROR"}, f"engine not started: {e}")
             return {"CANCELLED"}
@@ -145,6 +148,8 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             job.cancel()
         state = job.poll()
         props.progress = job.fraction
+        if job.task and job.task != "localize":  # the engine's later stages: "merge photo splats", "polish merged.ply"
+            props.status = job.task
         if state == "running":
             return {"PASS_THROUGH"}
         return self._finish(context, state)
@@ -178,8 +183,9 @@ class MACE_OT_import_queries(bpy.types.Operator, ImportHelper):
             splats_bpy.import_photo_splats(splatted, upright=props.upright, merged=merged)
         except (ValueError, OSError) as e:  # AssetError names the file; the cameras stay
             self.report({"ERROR"}, f"photo splats not imported: {e}")
+        polished = jobs.photo_polish(out) if merged else None
         props.status = f"{len(recs) - len(rejected)} localized, {len(rejected)} rejected" + (
-            f", {len(splatted)} splatted" if splatted else "")
+            f", {len(splatted)} splatted" if splatted else "") + (f", {jobs.polish_line(polished)}" if polished else "")
         props.rejected = ", ".join(rejected)
         self.report({"INFO"}, props.status)
         return {"FINISHED"}
@@ -286,6 +292,11 @@ class MACE_SceneProps(bpy.types.PropertyGroup):
                                     "(the engine's merged.ply: lighter to view and export)"),
                ("EACH", "Each photo", "one object per photo, \"<photo> splats\", to hide or delete one by one")],
         description="how the photos' splats come into the scene")
+    polish_minutes: bpy.props.FloatProperty(
+        name="Polish (min)", default=0.0, min=0.0, soft_max=30.0, precision=1,
+        description="then optimise the merged splats against the photos at their localized poses for this many "
+                    "minutes (sharper where photos overlap: on 2 CPU cores about 1.3 dB in 2 minutes for 4 photos); "
+                    "0: as merged, in a fraction of a second a photo")
     running: bpy.props.BoolProperty(default=False)
     cancel_requested: bpy.props.BoolProperty(default=False)
     progress: bpy.props.FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")

@@ -26,6 +26,8 @@ class MACE_PT_localize_splat(bpy.types.Panel):
         col.prop(props, "splat_head")
         if props.splat_head:
             col.prop(props, "photo_splats")
+            if props.photo_splats == "MERGED":
+                col.prop(props, "polish_minutes")
         if props.running:
             col.progress(factor=props.progress, text=props.status or "localizing")
             col.operator("mace.cancel", icon="CANCEL")

@@ -99,6 +99,13 @@ out["merged_file_gaussians"] = [Path(merged_path).name, len(io.read_splats(merge
 assert bpy.ops.mace.export(filepath=str(work / "with_merged.ply")) == {"FINISHED"}
 out["export_with_merged_splats"] = len(io.read_splats(work / "with_merged.ply")[0])
 out["photo_splats_default"] = bpy.context.scene.mace.photo_splats
+# the panel's Polish defaults to 0: merged.ply as merged, and poses.json says it was not polished
+out["polish_default"] = [bpy.context.scene.mace.polish_minutes, jobs.photo_polish(poses)]
+try:
+    jobs.start_localize(engine_python, map_path, photos, focal=114.3, polish_minutes=1.0)
+    out["polish_without_head"] = "started"
+except ValueError as e:
+    out["polish_without_head"] = str(e)
 jobs.discard_output(poses)
 out["temp_output_removed"] = not Path(poses).parent.exists()
 kept = work / "kept" / "poses.json"

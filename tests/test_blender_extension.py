@@ -199,6 +199,8 @@ def test_scene_operators_with_real_files(blender, built_zip, tiny_map, tiny_scen
     assert photos == ", ".join(p for p, _, _ in res["photo_splats"]), photos
     assert res["merged_file_gaussians"] == ["merged.ply", n_merged, n_merged] and n_merged < 160 * 120 * res["localized"]
     assert res["export_with_merged_splats"] == 5000 + n_merged
+    assert res["polish_default"] == [0.0, None]  # Polish is opt-in; polishing is checked headless below
+    assert res["polish_without_head"] == "polishing the photos' merged splats needs a splat head"
     assert res["photo_splats_failure"] == [True, 0, True], res["photo_splats_failure"]  # the scene as it was
     assert res["cancel_state"] == "cancelled" and res["cancel_returncode"] != 0
     assert not res["cancel_left_output"] and res["collections_unchanged"]
@@ -252,7 +254,8 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "MACE_ENGINE_PYTHON": sys.executable}
     cmd = ["timeout", "600", blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
            str(work / "photos"), "--focal", "114.3", "--splats", str(work / "known.ply"), "--out", str(out),
-           "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend"), "--splat-head", str(tiny_splat_head)]
+           "--formats", "ply,glb,usdz", "--blend", str(out / "scene.blend"), "--splat-head", str(tiny_splat_head),
+           "--polish-minutes", "0.1"]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "photos localized" in r.stdout and "5000 Gaussians" in r.stdout
@@ -264,6 +267,10 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
     assert f"{n_loc} photos splatted (merged)" in r.stdout and all(("splats" in f) == f["localized"] for f in poses)
     n_merged = json.loads((out / "poses.json").read_text())["merged_gaussians"]
     assert 160 * 120 <= n_merged < 160 * 120 * n_loc
+    # --polish-minutes: merged.ply fitted to the photos (poses.json's record), and the printout says so
+    polish = json.loads((out / "poses.json").read_text())["polish"]
+    assert polish["minutes"] == 0.1 and polish["steps"] >= 3 and polish["psnr_after"] > polish["psnr_before"], polish
+    assert f"polished {polish['steps']} steps: {polish['psnr_before']:.1f} -> {polish['psnr_after']:.1f} dB" in r.stdout
     for fmt in ("ply", "glb", "usdz"):  # the known splats and the localized photos' merged splats
         s, cams = read_splats(out / f"scene.{fmt}")
         assert len(s) == 5000 + n_merged and (fmt == "ply" or len(cams) == n_loc)
@@ -288,6 +295,12 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
     assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats (or --splat-head)"
+    for extra in ([], ["--photo-splats", "each"]):  # nothing to polish: refused before the engine starts
+        bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
+                              str(work / "photos"), "--focal", "114.3", "--out", str(tmp_path / "x"),
+                              "--polish-minutes", "1", *extra, *(["--splat-head", str(tiny_splat_head)] if extra else [])],
+                             capture_output=True, text=True, env=env, timeout=300)
+        assert bad.returncode == 1 and "--polish-minutes polishes the photos' merged splats" in bad.stderr, bad.stderr
     # `blender -b -P export_scene.py -- ARGS` hands the script Blender's own argv: only what follows `--` counts
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "-b", "--", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
