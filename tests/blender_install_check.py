@@ -24,6 +24,26 @@ except RuntimeError as e:
 out["status_bad"] = prefs.status
 # what the query photos' file browser shows: the installed operator's filter
 out["photo_glob"] = bpy.ops.mace.import_queries.get_rna_type().properties["filter_glob"].default
+# every property and operator the panel draws exists (a misspelt one would break the sidebar, which has no
+# window to draw in here)
+import importlib, inspect, re
+
+src = inspect.getsource(importlib.import_module(mod + ".mace_blender.panel").MACE_PT_localize_splat.draw)
+drawn_props = re.findall(r'prop\(props, "(\w+)"', src)
+drawn_ops = re.findall(r'operator\("(\w+)\.(\w+)"', src)
+known = set(bpy.context.scene.mace.bl_rna.properties.keys())
+
+
+def op_exists(cat: str, name: str) -> bool:
+    try:
+        getattr(getattr(bpy.ops, cat), name).get_rna_type()
+        return True
+    except KeyError:
+        return False
+
+
+out["panel_props"] = [drawn_props, [p for p in drawn_props if p not in known]]
+out["panel_ops"] = [len(drawn_ops), [".".join(o) for o in drawn_ops if not op_exists(*o)], op_exists("mace", "no_such_op")]
 bpy.ops.preferences.addon_disable(module=mod)
 out["panel_after_disable"] = hasattr(bpy.types, "MACE_PT_localize_splat")
 print("@@RESULT " + json.dumps(out))

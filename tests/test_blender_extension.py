@@ -86,6 +86,10 @@ def test_installs_registers_and_checks_engine(blender, built_zip, tmp_path):
     assert not res["check_bad"] and res["status_bad"] == "engine not found at /no/such/python"
     assert "engine not found at /no/such/python" in res["error_reported"]
     assert not res["panel_after_disable"]
+    props, missing = res["panel_props"]  # what the sidebar draws is registered
+    assert {"map_path", "splat_head", "photo_splats", "polish_minutes"} <= set(props) and not missing, res["panel_props"]
+    n_ops, missing, bogus = res["panel_ops"]
+    assert n_ops >= 6 and not missing and not bogus, res["panel_ops"]
     globs = set(res["photo_glob"].split(";"))
     assert {"*.jpg", "*.JPEG", "*.png", "*.tif", "*.TIFF", "*.webp", "*.bmp"} <= globs, res["photo_glob"]
 
