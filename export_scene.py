@@ -71,14 +71,14 @@ def run(args: argparse.Namespace) -> str:
     from mace_blender import cameras_bpy, jobs, splats_bpy
     from mace_blender.operators import scene_cameras, scene_splats
 
+    if args.polish_minutes and not (args.splat_head and args.photo_splats == "merged"):
+        raise SystemExit("--polish-minutes polishes the photos' merged splats: give --splat-head (and not "
+                         "--photo-splats each)")
     if not bpy.data.filepath:  # Blender's startup scene, not a .blend the user opened: no default cube in the output
         bpy.ops.wm.read_homefile(use_empty=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     notes = []
-    if args.polish_minutes and not (args.splat_head and args.photo_splats == "merged"):
-        raise SystemExit("--polish-minutes polishes the photos' merged splats: give --splat-head (and not "
-                         "--photo-splats each)")
     if args.map or args.images:
         if not (args.map and args.images):
             raise SystemExit("--map and --images go together")

@@ -301,10 +301,11 @@ def test_export_scene_headless(blender, tiny_map, tiny_scene, tiny_splat_head, t
     assert bad.returncode == 1 and bad.stderr.strip() == "export_scene: error: nothing to export: give --splats (or --splat-head)"
     for extra in ([], ["--photo-splats", "each"]):  # nothing to polish: refused before the engine starts
         bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "--map", str(tiny_map), "--images",
-                              str(work / "photos"), "--focal", "114.3", "--out", str(tmp_path / "x"),
+                              str(work / "photos"), "--focal", "114.3", "--out", str(tmp_path / "refused"),
                               "--polish-minutes", "1", *extra, *(["--splat-head", str(tiny_splat_head)] if extra else [])],
                              capture_output=True, text=True, env=env, timeout=300)
         assert bad.returncode == 1 and "--polish-minutes polishes the photos' merged splats" in bad.stderr, bad.stderr
+        assert not (tmp_path / "refused").exists()  # refused before anything is written
     # `blender -b -P export_scene.py -- ARGS` hands the script Blender's own argv: only what follows `--` counts
     bad = subprocess.run([blender["python"], str(REPO / "export_scene.py"), "-b", "--", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, env=env, timeout=300)
