@@ -64,12 +64,17 @@ def discard_output(poses_json: str) -> None:
         _TEMP_DIRS.discard(folder)
 
 
+def _poses_record(poses_json: str) -> dict:
+    """poses.json as ``mace localize`` writes it (frames, up, merged splats, polish); {} for a bare list of
+    cameras, which says none of that."""
+    data = json.loads(Path(poses_json).read_text())
+    return data if isinstance(data, dict) else {}
+
+
 def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict[str, str], str | None]:
     """Records, {name: image path} and the map world's up axis as the poses.json says it (None: it does not)."""
     recs = cams_mod.read_poses_json(Path(poses_json))
-    data = json.loads(Path(poses_json).read_text())
-    if not isinstance(data, dict):  # a bare list of cameras
-        return recs, {}, None
+    data = _poses_record(poses_json)
     images = {r["name"]: r["image"] for r in data.get("frames", []) if r.get("image")}
     return recs, images, data.get("up")
 
@@ -77,25 +82,21 @@ def read_localized(poses_json: str) -> tuple[list["cams_mod.CameraRecord"], dict
 def photo_splats(poses_json: str) -> list[tuple[str, str]]:
     """(photo name, its splat file) for each photo ``mace localize --splat-head`` turned into splats; the
     files' paths in poses.json are relative to its folder."""
-    data = json.loads(Path(poses_json).read_text())
-    frames = data.get("frames", []) if isinstance(data, dict) else []
     base = Path(poses_json).parent
-    return [(r["name"], str(base / r["splats"])) for r in frames if r.get("splats")]
+    return [(r["name"], str(base / r["splats"])) for r in _poses_record(poses_json).get("frames", []) if r.get("splats")]
 
 
 def merged_photo_splats(poses_json: str) -> str | None:
     """The file holding every splatted photo's Gaussians with overlaps merged (``mace localize`` writes it
     beside them); None when poses.json names none (no photo splatted, or an engine from before it)."""
-    data = json.loads(Path(poses_json).read_text())
-    rel = data.get("merged_splats") if isinstance(data, dict) else None
+    rel = _poses_record(poses_json).get("merged_splats")
     return str(Path(poses_json).parent / rel) if rel else None
 
 
 def photo_polish(poses_json: str) -> dict | None:
     """poses.json's record of polishing the photos' merged.ply (steps, seconds ``s``, ``psnr_before`` /
     ``psnr_after`` in dB at up to 4 of the photos); None when it was not polished."""
-    data = json.loads(Path(poses_json).read_text())
-    rec = data.get("polish") if isinstance(data, dict) else None
+    rec = _poses_record(poses_json).get("polish")
     return rec if rec and rec.get("steps") else None
 
 
