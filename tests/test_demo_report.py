@@ -3,6 +3,7 @@ the main job ends with, on made-up numbers so it runs in a second (the demo itse
 import json
 
 import numpy as np
+import pytest
 
 from mace_engine.bench.localization import COLUMNS
 from mace_engine.bench.paired import paired_rows
@@ -72,3 +73,22 @@ def test_the_demo_ends_with_its_headline_numbers():
     assert headline(r) == ["ACE    94% localized, median n/a (under half localized), 25% within 25 cm / 2 deg, latency 35 ms",
                            "MACE   94% localized, median 87.7 cm / 5.55 deg, 25% within 25 cm / 2 deg, latency 35 ms",
                            "splats input-view PSNR 41.61 dB; merged.ply at input views 20.00 dB"]
+
+
+def test_demo_budgets_from_the_command_line():
+    """``mace demo --iterations N`` scales the mapping of the full-size scene (or of ``--quick``'s) and
+    nothing else; a step count below 1 is refused before anything renders."""
+    from mace_engine.cli.demo import demo_config
+    from mace_engine.cli.main import build_parser
+    from mace_engine.demo.pipeline import DemoConfig
+    from mace_engine.errors import MaceError
+
+    args = build_parser().parse_args(["demo", "--iterations", "1200", "--seed", "3"])
+    cfg = demo_config(args.quick, args.seed, args.iterations)
+    assert (cfg.preset, cfg.iterations, cfg.seed) == ("default", 1200, 3)
+    assert cfg.splat_minutes == DemoConfig().splat_minutes and cfg.polish_minutes == DemoConfig().polish_minutes
+    assert demo_config(False, 0, None) == DemoConfig()
+    quick = demo_config(True, 0, 200)
+    assert (quick.preset, quick.iterations) == ("tiny", 200) and quick.splat_views == DemoConfig.quick().splat_views
+    with pytest.raises(MaceError, match="--iterations must be a positive integer, got 0"):
+        demo_config(False, 0, 0)

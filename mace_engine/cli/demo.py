@@ -1,12 +1,14 @@
-"""``mace demo [--out DIR] [--quick]``: the main job on the embedded default data (see
+"""``mace demo [--out DIR] [--quick] [--iterations N]``: the main job on the embedded default data (see
 :mod:`mace_engine.demo.pipeline`)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 from mace_engine.demo.pipeline import DemoConfig, run_demo
+from mace_engine.errors import MaceError
 
 
 def register(sub) -> None:
@@ -14,14 +16,25 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
     p.add_argument("--quick", action="store_true", help="smoke run on the tiny scene (a few minutes)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iterations", type=int, default=None,
+                   help="mapping steps per map, split among MACE's experts (default: the engine's, 6000; "
+                        "--quick: 600). Fewer take the full-size scene through every stage in a couple of hours "
+                        "on a CPU without native bf16, at coarser poses")
     p.set_defaults(func=run)
+
+
+def demo_config(quick: bool, seed: int, iterations: int | None) -> DemoConfig:
+    """The demo's budgets: the full run's or ``--quick``'s, with the seed and (when given) the mapping steps."""
+    cfg = DemoConfig.quick() if quick else DemoConfig()
+    if iterations is not None and iterations < 1:
+        raise MaceError(f"--iterations must be a positive integer, got {iterations}")
+    its = {} if iterations is None else {"iterations": iterations}
+    return dataclasses.replace(cfg, seed=seed, **its)
 
 
 def run(args: argparse.Namespace) -> int:
     t0 = time.time()
-    cfg = DemoConfig.quick() if args.quick else DemoConfig()
-    cfg = DemoConfig(**{**cfg.__dict__, "seed": args.seed})
-    r = run_demo(cfg, args.out)
+    r = run_demo(demo_config(args.quick, args.seed, args.iterations), args.out)
     print("\n".join(headline(r)))
     print(f"report: {args.out / 'report.md'} (and report.html); total {time.time() - t0:.0f} s")
     return 0

@@ -91,9 +91,12 @@ def run_demo(cfg: DemoConfig, out: Path) -> dict:
     timings = {}
     if not bf16_is_native():
         # The README's demo times were measured with native bf16 (AMX): say up front why this run is slower.
+        hint = ("; `mace demo --iterations 1200` takes the full-size town through every stage in about an hour "
+                "on 2 AVX2 cores once it is rendered, at coarser poses" if cfg.iterations > 1200 else "")
         log.warning("this CPU has no native bf16 (%s): the maps train in float32; expect mapping to take far "
                     "longer than the README's times (a training step: 76 ms in bf16 on 2 AMX cores, 0.95 s in "
-                    "float32 on 2 AVX2 cores; `mace bench head-step` measures this machine)", torch_cpu_capability())
+                    "float32 on 2 AVX2 cores; `mace bench head-step` measures this machine)%s",
+                    torch_cpu_capability(), hint)
     scene = generate(SynthConfig(preset=cfg.preset, seed=cfg.seed))
     capture = load_capture(scene)
     timings["scene_s"] = time.time() - t0
