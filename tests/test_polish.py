@@ -63,6 +63,20 @@ def test_polishing_fits_the_merged_set_to_every_view():
     assert torch.equal(grey.sh_NK3, wall(colour=False).sh_NK3)  # the input is not changed in place
 
 
+def test_a_budget_too_short_for_every_view_says_so(caplog):
+    """Minutes that end before each view had a step (a big merged set on a slow machine) are nearly wasted:
+    the polish says so, and not when its step limit, not the clock, stopped it."""
+    views = [view_at(x, wall(colour=True)) for x in (-1.0, 0.0, 1.0)]
+    grey = wall(colour=False)
+    with caplog.at_level("WARNING", logger="mace_engine.splat.polish"):
+        _, history = polish_merged(grey, views, PolishConfig(minutes=1e-9, max_steps=100))
+    assert len(history) < 3 and "fewer than the 3 views" in caplog.text and "--polish-minutes" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mace_engine.splat.polish"):
+        _, history = polish_merged(grey, views, PolishConfig(minutes=10, max_steps=2))
+    assert len(history) == 2 and caplog.text == ""
+
+
 def test_no_budget_writes_the_merged_set_as_it_is():
     views = [view_at(0.0, wall(colour=True))]
     grey = wall(colour=False)

@@ -9,6 +9,7 @@ a small scene (the fountain, 196k Gaussians, 219 steps) but 0.8 dB on a big one 
 Densification is not implemented: every pixel of every view already has a Gaussian."""
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -17,6 +18,8 @@ from mace_engine.splat.baseline import optimise_scene
 from mace_engine.splat.merge import select
 from mace_engine.splat.train import SplatConfig
 from mace_engine.splat.views import SplatView
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -49,4 +52,9 @@ def polish_merged(merged: Gaussians, views: list[SplatView], cfg: PolishConfig) 
     g, history = optimise_scene(merged, views, SplatConfig(minutes=cfg.minutes, max_steps=cfg.max_steps,
                                                            ssim_lambda=cfg.ssim_lambda, seed=cfg.seed),
                                 label="polish merged.ply")
+    if len(history) < min(cfg.max_steps, len(views)):  # the clock stopped it before every view had a step
+        # The default town's 4.94M Gaussians: 42 steps of 96 views in 5 minutes on 2 AVX2 cores, +0.12 dB.
+        log.warning("polished %d Gaussians for only %d steps in %.1f minutes, fewer than the %d views: a view "
+                    "rendered at most once gains little; give the polish more minutes (--polish-minutes), or 0 "
+                    "to skip it", len(merged.opacities_N), len(history), cfg.minutes, len(views))
     return select(g, g.opacities_N >= cfg.min_opacity), history
