@@ -90,5 +90,5 @@ def test_demo_budgets_from_the_command_line():
     assert demo_config(False, 0, None) == DemoConfig()
     quick = demo_config(True, 0, 200)
     assert (quick.preset, quick.iterations) == ("tiny", 200) and quick.splat_views == DemoConfig.quick().splat_views
-    with pytest.raises(MaceError, match="--iterations must be a positive integer, got 0"):
+    with pytest.raises(MaceError, match="--iterations must be >= 1, got 0"):
         demo_config(False, 0, 0)

@@ -27,7 +27,7 @@ def demo_config(quick: bool, seed: int, iterations: int | None) -> DemoConfig:
     """The demo's budgets: the full run's or ``--quick``'s, with the seed and (when given) the mapping steps."""
     cfg = DemoConfig.quick() if quick else DemoConfig()
     if iterations is not None and iterations < 1:
-        raise MaceError(f"--iterations must be a positive integer, got {iterations}")
+        raise MaceError(f"--iterations must be >= 1, got {iterations}")
     its = {} if iterations is None else {"iterations": iterations}
     return dataclasses.replace(cfg, seed=seed, **its)
 
