@@ -427,6 +427,8 @@ def test_gate_options_reach_the_config_and_reject_negatives(tiny_scene, tmp_path
     assert mapping_config(p.parse_args([])).gate.iterations == GateTrainConfig().iterations
     with pytest.raises(MaceError, match="--gate-iterations must be >= 1"):
         mapping_config(p.parse_args(["--gate-iterations", "0"]))
+    with pytest.raises(MaceError, match="--iterations must be >= 1, got 0"):
+        mapping_config(p.parse_args(["--iterations", "0"]))
     assert mapping_config(p.parse_args(["--gate-vote-power", "4"])).gate.vote_power == 4.0
     assert mapping_config(p.parse_args([])).gate.vote_power == GateTrainConfig().vote_power == 16.0
     for bad in ("-1", "inf", "nan"):

@@ -109,6 +109,8 @@ def mapping_config(args: argparse.Namespace):
     from mace_engine.train.mapping import MapConfig
 
     d = MapConfig()
+    if args.iterations < 1:  # else the trainer's scheduler fails after the buffer's minutes, with a traceback
+        raise MaceError(f"--iterations must be >= 1, got {args.iterations}")
     bf16 = False if getattr(args, "no_bf16", False) else bf16_from_precision(args.precision)
     train = dataclasses.replace(d.train, iterations=args.iterations, batch=args.batch,
                                 feature_noise=args.feature_noise, bf16=bf16, seed=args.seed,  # noise None: auto
