@@ -43,8 +43,8 @@ from mace_engine.model.visual_words import visual_words, vlad
 from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.balance import Balancer, BalanceConfig
 from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
-from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, rows_per_frame, rows_per_view,
-                                             train_gate)
+from mace_engine.train.gate_targets import expert_losses
+from mace_engine.train.gate_training import GateTrainConfig, rows_per_frame, rows_per_view, train_gate
 from mace_engine.train.partition import nearest_camera
 
 ap = argparse.ArgumentParser()

@@ -29,8 +29,9 @@ from mace_engine.model.gate import Gate, GateConfig, embed, gate_from_state_dict
 from mace_engine.train.buffer import BufferConfig, build_buffer, to_tensor
 from mace_engine.train.augment import AugmentConfig
 from mace_engine.train.balance import Balancer, BalanceConfig
-from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
-                                             rows_per_view, train_gate, view_embeddings)
+from mace_engine.train.gate_targets import expert_losses
+from mace_engine.train.gate_training import (GateTrainConfig, image_embeddings, rows_per_frame, rows_per_view,
+                                             train_gate, view_embeddings)
 
 ap = argparse.ArgumentParser()
 ap.add_argument("map")

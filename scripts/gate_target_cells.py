@@ -14,7 +14,8 @@ import torch
 
 from mace_engine.model.mapfile import load_map
 from mace_engine.train.buffer import TrainingBuffer
-from mace_engine.train.gate_training import GateTrainConfig, expert_losses, rows_per_view
+from mace_engine.train.gate_targets import expert_losses
+from mace_engine.train.gate_training import GateTrainConfig, rows_per_view
 
 CLAMP_PX = GateTrainConfig().target_clamp_px
 m = load_map(sys.argv[1])

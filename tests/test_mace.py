@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import re
 import subprocess
 import sys
 
@@ -317,7 +319,7 @@ def test_expert_losses_in_chunks_equal_each_images_own_loss():
     be the mean reprojection loss over its own (sampled) cells, ``inf`` for an image without cells."""
     from mace_engine.model.head import ExpertHead, HeadConfig
     from mace_engine.train.buffer import TrainingBuffer
-    from mace_engine.train.gate_training import TARGET_LOSS, expert_losses
+    from mace_engine.train.gate_targets import TARGET_LOSS, expert_losses
     from mace_engine.train.loss import reprojection_loss
 
     gen = torch.Generator().manual_seed(0)
@@ -343,6 +345,59 @@ def test_expert_losses_in_chunks_equal_each_images_own_loss():
                 ref, _ = reprojection_loss(e.points(buf.feats_NC[r].float()), buf.pixel_N2[r],
                                            w2c_V34[view_N[r]], K_V33[view_N[r]], 10.0, TARGET_LOSS)
             assert out[i, k].item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+def test_staged_targets_are_the_reference_on_the_cells_they_read(caplog):
+    """``expert_targets`` reads every expert on each sample's first cells, then more cells only for the
+    experts still close to the best: z = 0 leaves no call open (the argmin over the first cells), an
+    infinite z opens all (the reference's argmin over every sampled cell), and z = 3 gets the clear calls
+    right at under half the reference's reads. The buffer's pixels are two experts' projections (2 px of
+    noise), half the samples each (their centres a metre apart); a third expert, the first nudged, makes close
+    calls; a fourth, the first shifted by a metre, never wins."""
+    from mace_engine.model.head import ExpertHead, HeadConfig
+    from mace_engine.train.buffer import TrainingBuffer
+    from mace_engine.train.gate_targets import expert_losses, expert_targets
+
+    gen = torch.Generator().manual_seed(0)
+    N, V, S = 3000, 30, 30
+    view_N = torch.randint(V, (N,), generator=gen)
+    w2c_V34 = torch.eye(4)[:3].repeat(V, 1, 1)
+    w2c_V34[:, :, 3] = 0.3 * torch.randn(V, 3, generator=gen)
+    K_V33 = torch.tensor([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]]).repeat(V, 1, 1)
+    feats_NC = torch.randn(N, 16, generator=gen).half()
+    centres = torch.tensor([[0.0, 0, 5], [1.0, 0, 6]])
+    torch.manual_seed(0)  # the heads' initialisation
+    heads = [ExpertHead(HeadConfig(16, 32, 1, 2), centres + torch.tensor([0.0, float(k == 1), 0])) for k in range(4)]
+    with torch.no_grad():
+        for p, q in zip(heads[2].parameters(), heads[0].parameters()):
+            p.copy_(q + 0.002 * torch.randn(p.shape, generator=gen))
+        heads[3].load_state_dict(heads[0].state_dict())
+        heads[3].centres += torch.tensor([1.0, 0, 0])
+        rows_S = list(torch.split(torch.randperm(N, generator=gen), N // S))
+        pixel_N2 = torch.zeros(N, 2)
+        for s, rows in enumerate(rows_S):  # even samples seen by expert 0, odd by expert 1
+            cam = torch.einsum("nij,nj->ni", w2c_V34[view_N[rows], :, :3], heads[s % 2].points(feats_NC[rows].float()))
+            cam += w2c_V34[view_N[rows], :, 3]
+            uv = torch.einsum("nij,nj->ni", K_V33[view_N[rows]], cam)
+            pixel_N2[rows] = uv[:, :2] / uv[:, 2:] + 2 * torch.randn(len(rows), 2, generator=gen)
+    buf = TrainingBuffer(feats_NC, pixel_N2, view_N, w2c_V34, K_V33, torch.arange(V))
+    rows_S.append(torch.arange(0))  # a sample without cells: expert 0, as the reference's all-inf row
+    full = expert_losses(heads, buf, rows_S, 10.0, cells=64, seed=3, bf16=False).argmin(1)
+    firsts = expert_losses(heads, buf, rows_S, 10.0, cells=4, seed=3, bf16=False).argmin(1)
+    odd = torch.arange(S) % 2 == 1
+    assert (full[:S][odd] == 1).all() and (full[:S][~odd] != 1).all() and not (full == 3).any() and full[-1] == 0
+    assert (full != firsts).any()  # four cells do not tell the twins apart everywhere, or the test proves nothing
+    staged = lambda z: expert_targets(heads, buf, rows_S, 10.0, 64, 3, False, first=4, z=z)
+    assert torch.equal(staged(0.0), firsts) and torch.equal(staged(float("inf")), full)
+    assert torch.equal(expert_targets(heads, buf, rows_S, 10.0, 64, 3, False, first=64), full)
+    with caplog.at_level(logging.INFO, logger="mace_engine.train.gate_targets"):
+        mid = staged(3.0)
+    # the clear calls as the reference; the twins' samples to a twin, mostly the reference's (their means
+    # are within noise of each other: a round may drop the one the last cells would have favoured)
+    assert torch.equal(mid[:S][odd], full[:S][odd]) and (mid[:S][~odd] != 1).all() and not (mid == 3).any()
+    assert (mid == full).float().mean() >= 0.9
+    read, total = map(int, re.search(r"(\d+) of the reference's (\d+) expert-cell", caplog.text).groups())
+    assert read < total / 2  # the far expert and the clear calls stop early
 
 
 def test_mace_map_routes_saves_and_loads(k2_map):

@@ -1,7 +1,7 @@
-"""Training the gate: targets from frozen experts, then a supervised router with ALF-LB.
+"""Training the gate: a supervised router with ALF-LB, toward targets from frozen experts.
 
-Target of image i: k* = argmin_k of expert k's reprojection loss on i's cells under i's ground-truth pose
-(soft clamp ``target_clamp_px``). The gate is trained with cross-entropy on its raw logits z (the router
+Target of image i (``train.gate_targets``): k* = argmin_k of expert k's reprojection loss on i's cells under
+i's ground-truth pose (soft clamp ``target_clamp_px``). The gate is trained with cross-entropy on its raw logits z (the router
 bias gets no gradient, as in DeepSeek-V3's auxiliary-loss-free balancing: it only steers selection);
 ALF-LB moves the bias from the usage of Gumbel-softmax(z + b) weights."""
 from __future__ import annotations
@@ -18,12 +18,9 @@ from mace_engine.data.images import load_frame_image
 from mace_engine.encoders import Encoder
 from mace_engine.encoders.texture import textured_cells
 from mace_engine.model.gate import MIN_EMBED_CELLS, Gate, embed
-from mace_engine.model.head import ExpertHead
-from mace_engine.precision import resolve_bf16
 from mace_engine.progress import Progress
 from mace_engine.train.balance import Balancer, gumbel_weights
 from mace_engine.train.buffer import TrainingBuffer, to_tensor
-from mace_engine.train.loss import LossConfig, reprojection_loss_per_cell
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +36,12 @@ class GateTrainConfig:
     # (5130 augmented views) 128 cells pick the same expert as 512 for 99.86 % of the views (256: 99.90 %;
     # 512 with another sample: 99.98 %) in 30 s instead of 84 s, and the targets are computed twice a map.
     cells_per_image: int = 128
+    # The targets read in rounds (``gate_targets.expert_targets``): every expert on the first
+    # ``target_first_cells`` of those cells, then twice as many per round for the experts still within
+    # ``target_z`` standard errors of the best. >= cells_per_image: every cell of every sample (the maps
+    # before it).
+    target_first_cells: int = 16
+    target_z: float = 3.0
     # Train on the buffer's augmented views (scale, rotation, brightness) as well as the mapping images: the
     # queries are seen from other places and angles. Default town, one K = 4 map (width 256, 4000
     # iterations), 120 queries: the gate picks Poker's expert for 81 % -> 92 %, 69 % -> 79 % localized,
@@ -106,42 +109,6 @@ def view_embeddings(buf: TrainingBuffer, rows_V: list[torch.Tensor],
     emb = [embed(buf.feats_NC[rows_V[v]].float().T, None, words_WC) for v in idx.tolist()]
     C = buf.feats_NC.shape[1]
     return (torch.stack(emb) if emb else torch.zeros(0, len(words_WC) * C if words_WC is not None else 2 * C)), idx
-
-
-#: The targets compare how well each expert explains an image: reprojection only, no depth prior (a
-#: training regulariser, not evidence) and no triangulation term (not every cell has a target).
-TARGET_LOSS = LossConfig(depth_prior=0.0, triangulation=0.0)
-
-
-@torch.no_grad()
-def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_F: list[torch.Tensor], clamp_px: float,
-                  cells: int, seed: int = 0, bf16: bool | None = None, chunk: int = 65536) -> torch.Tensor:
-    """(F, K) mean reprojection loss of each expert on (a sample of) each image's cells; ``inf`` where an
-    image has no cells. The samples' cells run through each expert in chunks of ``chunk`` rows: one
-    forward per image and expert (512 rows) took 1.7x as long (167.5 vs 96.5 s on a K = 4 default-town
-    map's 5770 samples)."""
-    gen = torch.Generator().manual_seed(seed)
-    bf16 = resolve_bf16(bf16)
-    picks = [rows[torch.randperm(len(rows), generator=gen)[:cells]] for rows in rows_F]
-    count_F = torch.tensor([len(r) for r in picks], dtype=torch.long)
-    r_M = torch.cat(picks) if picks else torch.zeros(0, dtype=torch.long)
-    image_M = torch.repeat_interleave(torch.arange(len(picks)), count_F)
-    sum_FK = torch.zeros(len(picks), len(experts), dtype=torch.float64)
-    with Progress("gate targets", len(r_M)) as bar:
-        for s in range(0, len(r_M), chunk):
-            r, image = r_M[s:s + chunk], image_M[s:s + chunk]
-            view = buf.view_N[r]
-            feats = buf.feats_NC[r].float()
-            for k, e in enumerate(experts):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    pred = e.points(feats).float()
-                loss_M = reprojection_loss_per_cell(pred, buf.pixel_N2[r], buf.w2c_V34[view], buf.K_V33[view],
-                                                    clamp_px, TARGET_LOSS)
-                sum_FK[:, k].index_add_(0, image, loss_M.double())
-            bar.update_to(s + len(r))
-    out = (sum_FK / count_F.clamp(min=1)[:, None]).float()
-    out[count_F == 0] = float("inf")
-    return out
 
 
 def train_gate(gate: Gate, emb_FD: torch.Tensor, target_F: torch.Tensor, cfg: GateTrainConfig,

@@ -28,8 +28,9 @@ from mace_engine.model.visual_words import visual_words
 from mace_engine.precision import describe, resolve_bf16
 from mace_engine.train.balance import BalanceConfig, Balancer
 from mace_engine.train.buffer import BufferConfig, TrainingBuffer, build_buffer, load_images
-from mace_engine.train.gate_training import (GateTrainConfig, expert_losses, image_embeddings, rows_per_frame,
-                                             rows_per_view, train_gate, view_embeddings)
+from mace_engine.train.gate_targets import expert_targets
+from mace_engine.train.gate_training import (GateTrainConfig, image_embeddings, rows_per_frame, rows_per_view,
+                                             train_gate, view_embeddings)
 from mace_engine.train.joint import JointConfig, train_joint
 from mace_engine.train.partition import auto_experts, partition_cameras, region_frames
 from mace_engine.train.trainer import TrainConfig, train_head
@@ -277,8 +278,8 @@ class _GateData:
 
     def targets(self, seed: int) -> torch.Tensor:
         """(F + V',) index of the expert with the lowest reprojection loss on each sample's cells."""
-        return expert_losses(self.heads, self.buf, self.rows, self.cfg.target_clamp_px, self.cfg.cells_per_image,
-                             seed, self.bf16).argmin(dim=1)
+        return expert_targets(self.heads, self.buf, self.rows, self.cfg.target_clamp_px, self.cfg.cells_per_image,
+                              seed, self.bf16, self.cfg.target_first_cells, self.cfg.target_z)
 
 
 def _jsonable(d):
