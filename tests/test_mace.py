@@ -30,7 +30,8 @@ def k2_map(tiny_scene, tmp_path_factory):
     # Batch 1280 and width 256: these tests check routing and formats, not accuracy, and a float32 step of
     # 5120 cells at width 512 takes ~1 s on 2 AVX2 cores. The gate trains 600 steps, not 1800 (its two
     # trainings were half the map's time): 76 s on 2 AVX2 cores instead of 116, the training images still 100 %
-    # routed to their best expert, 97.5 % to their cluster (95.6 % at 1800).
+    # routed to their best expert, 97.5 % to their cluster (95.6 % at 1800). With the targets in rounds
+    # (session 59) the map takes 58 s, the gate's two fits 13 s of it.
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
          "--width", "256", "--gate-iterations", "600")
     return out
