@@ -1,7 +1,8 @@
-"""The gate's targets in two stages against every cell: on a K-expert map's own buffer (rebuilt with the map's
+"""The gate's targets read in rounds against every cell: on a K-expert map's own buffer (rebuilt with the map's
 buffer config and seed), the samples build_map trains its gate on (mapping images, then augmented views),
 each expert's argmin over ``cells_per_image`` cells (``expert_losses``, seeds 0 and 1: the sampling's own
-spread), then ``expert_targets`` for each ``--first`` x ``--z``: agreement with seed 0's reference and time.
+spread), then ``expert_targets`` for each ``--first`` x ``--z``: agreement with seed 0's reference and time
+(the "x faster" against the last reference run, seed 1's).
 
     .venv/bin/python scripts/gate_target_stages.py MAP.mace DATA [--first 16,32] [--z 2,3] [--buffer-cache F.pt]
 

@@ -85,15 +85,21 @@ def expert_losses(experts: list[ExpertHead], buf: TrainingBuffer, rows_S: list[t
     return out
 
 
+def _best_live(loss_sCK: torch.Tensor, valid_sC: torch.Tensor, live_sK: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each sample's live expert with the lowest mean loss over its valid cells (s,), the losses with the
+    invalid cells and dead experts zeroed (s, C, K, float64) and the valid cells' count (s, 1)."""
+    n_s1 = valid_sC.sum(dim=1, keepdim=True).clamp(min=1).double()
+    l_sCK = torch.where(valid_sC[:, :, None] & live_sK[:, None, :], loss_sCK, 0).double()
+    return torch.where(live_sK, l_sCK.sum(dim=1) / n_s1, float("inf")).argmin(dim=1), l_sCK, n_s1
+
+
 def _contenders(loss_sCK: torch.Tensor, valid_sC: torch.Tensor, live_sK: torch.Tensor, z: float) -> torch.Tensor:
     """(s, K) bool: the live experts whose mean loss over a sample's valid cells is within ``z`` standard
     errors of the best live one's, the best included. The test is paired (each cell's loss minus the best
     expert's on it), so how hard the cells are cancels. ``loss_sCK``: every live expert read on every valid
     cell."""
-    n_s1 = valid_sC.sum(dim=1, keepdim=True).clamp(min=1).double()
-    l_sCK = torch.where(valid_sC[:, :, None] & live_sK[:, None, :], loss_sCK, 0).double()
-    mean_sK = torch.where(live_sK, l_sCK.sum(dim=1) / n_s1, float("inf"))
-    best_s = mean_sK.argmin(dim=1)
+    best_s, l_sCK, n_s1 = _best_live(loss_sCK, valid_sC, live_sK)
     best_sC1 = l_sCK.gather(2, best_s[:, None, None].expand(-1, l_sCK.shape[1], 1))
     diff_sCK = torch.where(valid_sC[:, :, None], l_sCK - best_sC1, 0)
     dmean_sK = diff_sCK.sum(dim=1) / n_s1
@@ -142,9 +148,7 @@ def expert_targets(experts: list[ExpertHead], buf: TrainingBuffer, rows_S: list[
         idx = torch.nonzero(open_S).squeeze(1)
         live_SK[idx] = _contenders(loss_SCK[idx, :read], valid_SC[idx, :read], live_SK[idx], z)
     # the answer: the best live expert over the cells read (all a sample's cells, unless one was left)
-    n_S1 = valid_SC.sum(dim=1, keepdim=True).clamp(min=1).double()
-    mean_SK = torch.where(valid_SC[:, :, None] & live_SK[:, None, :], loss_SCK, 0).double().sum(dim=1) / n_S1
-    best_S = torch.where(live_SK, mean_SK, float("inf")).argmin(dim=1)
+    best_S = _best_live(loss_SCK, valid_SC, live_SK)[0]
     total = int(count_S.sum()) * K
     log.info("gate targets: %d of the reference's %d expert-cell losses (%.0f %%); %d of %d samples close to the "
              "end of their cells", reads, total, 100 * reads / max(1, total), int((live_SK.sum(dim=1) > 1).sum()), S)

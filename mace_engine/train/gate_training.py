@@ -1,9 +1,9 @@
 """Training the gate: a supervised router with ALF-LB, toward targets from frozen experts.
 
 Target of image i (``train.gate_targets``): k* = argmin_k of expert k's reprojection loss on i's cells under
-i's ground-truth pose (soft clamp ``target_clamp_px``). The gate is trained with cross-entropy on its raw logits z (the router
-bias gets no gradient, as in DeepSeek-V3's auxiliary-loss-free balancing: it only steers selection);
-ALF-LB moves the bias from the usage of Gumbel-softmax(z + b) weights."""
+i's ground-truth pose (soft clamp ``target_clamp_px``). The gate is trained with cross-entropy on its raw
+logits z (the router bias gets no gradient, as in DeepSeek-V3's auxiliary-loss-free balancing: it only
+steers selection); ALF-LB moves the bias from the usage of Gumbel-softmax(z + b) weights."""
 from __future__ import annotations
 
 import logging
