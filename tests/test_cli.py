@@ -98,7 +98,7 @@ def test_bench_mapping_options_reach_every_map(bench):
     knobs = ["--iterations", "7", "--batch", "1280", "--width", "256", "--buffer", "9000", "--short-side", "96",
              "--precision", "fp32", "--min-cell-std", "4", "--feature-noise", "0.5", "--seed", "3", "--depth-prior", "0",
              "--overlap", "0.5", "--blocks", "2", "--spread-targets", "8", "--balance-target", "uniform",
-             "--subpixel", "parabola"]
+             "--subpixel", "parabola", "--shared-start", "0.25"]
     if bench == "localization":  # `bench core` compares its own --centres list
         knobs += ["--decoder-centres", "16"]
     cfg = mapping_config(parser.parse_args(["bench", bench, "DATA", *knobs]))
@@ -108,12 +108,14 @@ def test_bench_mapping_options_reach_every_map(bench):
     assert (cfg.train.iterations, cfg.train.batch, cfg.width, cfg.buffer.size, cfg.buffer.short_side) == (7, 1280, 256, 9000, 96)
     assert cfg.train.bf16 is False and cfg.buffer.min_cell_std == 4.0 and cfg.train.feature_noise == 0.5
     assert cfg.seed == cfg.train.seed == 3
+    assert cfg.shared_start == 0.25 != MapConfig().shared_start
     assert cfg.balance.target == "uniform" and cfg.balance.enabled and MapConfig().balance.target == "targets"
     assert cfg.train.loss.depth_prior == 0.0 and MapConfig().train.loss.depth_prior > 0  # 0: ACE's loss
     assert config_from_args(parser.parse_args(["map", "DATA", "-o", "m.mace", *knobs])) == cfg
     default = mapping_config(parser.parse_args(["bench", bench, "DATA"]))
     assert default == MapConfig() and default.train.bf16 is None  # None: bf16 where native
-    for bad in (["--overlap", "-0.1"], ["--decoder-centres", "0"], ["--blocks", "-1"], ["--spread-targets", "-1"]):
+    for bad in (["--overlap", "-0.1"], ["--decoder-centres", "0"], ["--blocks", "-1"], ["--spread-targets", "-1"],
+                ["--shared-start", "1"], ["--shared-start", "-0.1"], ["--shared-start", "nan"]):
         with pytest.raises(MaceError, match=bad[0]):
             mapping_config(parser.parse_args(["bench", "localization", "DATA", *bad]))
 

@@ -88,6 +88,30 @@ def test_head_state_dict_describes_itself():
     assert torch.allclose(h.points(x), h2.points(x))
 
 
+def test_an_expert_started_from_a_shared_head_predicts_what_it_did():
+    """``start_from`` copies every layer and gives each of the new head's centres the logit of the other
+    head's nearest centre: with the same centres the two heads agree exactly; with a region's subset (the
+    nearest of the shared head's centres, 1 cm off) they agree on the points the shared head put near that
+    subset, and the new head is a copy, not a view."""
+    gen = torch.Generator().manual_seed(0)
+    centres_N3 = torch.randn(20, 3, generator=gen) * 10
+    shared = ExpertHead(HeadConfig(16, 32, 1, 20), centres_N3)
+    x_MC = torch.randn(200, 16, generator=gen)
+    same = ExpertHead(HeadConfig(16, 32, 1, 20), centres_N3.clone())
+    same.start_from(shared)
+    assert torch.equal(same.points(x_MC), shared.points(x_MC))
+    with torch.no_grad():  # make the shared head put every point near centres 0-4
+        shared.fc3.bias[4 + 5:] -= 30.0
+    region = ExpertHead(HeadConfig(16, 32, 1, 5), centres_N3[:5] + 0.01)
+    region.start_from(shared)
+    assert (region.points(x_MC) - shared.points(x_MC)).norm(dim=1).max() < 0.05
+    with torch.no_grad():
+        region.res3_conv1.weight.zero_()
+    assert shared.res3_conv1.weight.abs().sum() > 0
+    with pytest.raises(ValueError, match="head_skip.weight is"):
+        ExpertHead(HeadConfig(16, 64, 1, 5), centres_N3[:5]).start_from(shared)
+
+
 def test_decoder_output_is_a_convex_combination_plus_offset():
     centres = torch.tensor([[0.0, 0, 0], [100.0, 0, 0]])
     h = ExpertHead(HeadConfig(8, 16, 0, 2), centres)

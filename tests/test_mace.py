@@ -33,7 +33,7 @@ def k2_map(tiny_scene, tmp_path_factory):
     # routed to their best expert, 97.5 % to their cluster (95.6 % at 1800). With the targets in rounds
     # (session 59) the map takes 58 s, the gate's two fits 13 s of it.
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
-         "--width", "256", "--gate-iterations", "600")
+         "--width", "256", "--gate-iterations", "600", "--shared-start", "0.5")
     return out
 
 
@@ -421,6 +421,10 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     # the gate kept is trained afresh after the joint phase: its ALF-LB state starts at zero bias
     assert hist["final_gate"][0]["it"] == 0 and max(abs(b) for b in hist["final_gate"][0]["bias"]) < 0.01
     assert BalanceConfig.of_gate(m.gate) == BalanceConfig()  # the map records how its gate was balanced
+    # the shared start: half of the experts' 0.8 x 400 steps on one head over every frame, then 80 per expert
+    assert m.config["map"]["shared_start"] == 0.5
+    assert [h[-1]["it"] + 1 for h in m.stats["shared_history"]] == [160]
+    assert [h[-1]["it"] + 1 for h in m.stats["expert_history"]] == [80, 80]
     info = json.loads(mace("info", k2_map, "--json").stdout)
     assert info["experts"] == 2 and info["gate"] is True and info["gate_words"] == GateTrainConfig().words > 0
     assert m.gate["state_dict"]["words_WC"].shape == (GateTrainConfig().words, 64)  # the map holds its codebook
@@ -429,6 +433,7 @@ def test_mace_map_routes_saves_and_loads(k2_map):
     assert info["decoder_centres_per_expert"] == per_expert and info["decoder_centres"] == max(per_expert)
     text = mace("info", k2_map).stdout
     assert f"VLAD on {GateTrainConfig().words} visual words" in text
+    assert "iterations in " in text and ", experts from a shared start (50 %)" in text, text
     assert (f"{per_expert[0]} decoder centre(s)" if len(set(per_expert)) == 1
             else " / ".join(map(str, per_expert)) + " decoder centres") in text, text
 

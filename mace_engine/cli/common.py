@@ -74,6 +74,11 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: an expert also trains on the other regions' mapping frames whose distance to its "
                         "region's centre is at most (1 + OVERLAP) times the distance to their own; 0 = disjoint "
                         f"regions (default {d.overlap:g})")
+    p.add_argument("--shared-start", type=float, default=d.shared_start, metavar="F",
+                   help="MACE: spend this share of the experts' steps first on one head over every mapping frame, "
+                        "which each expert then starts from; 0 = experts from random weights. 0.5 helps small budgets "
+                        "(default town, K = 4: 73 -> 85 %% within 25 cm / 2 deg at 1200 iterations) and hurt the "
+                        f"default 6000 (100 -> 97.5 %%) (default {d.shared_start:g})")
     p.add_argument("--gate-words", type=int, default=d.gate.words, metavar="W",
                    help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
                         "of the mapping features); 0 = per-channel mean and std of the cells, the maps before "
@@ -123,6 +128,8 @@ def mapping_config(args: argparse.Namespace):
     triangulation = dataclasses.replace(d.triangulation, spread_px=args.spread_targets, subpixel=args.subpixel)
     if args.overlap < 0:
         raise MaceError(f"--overlap must be >= 0, got {args.overlap:g}")
+    if not 0 <= args.shared_start < 1:
+        raise MaceError(f"--shared-start must be in [0, 1), got {args.shared_start:g}")
     if args.blocks < 0:
         raise MaceError(f"--blocks must be >= 0, got {args.blocks}")
     if args.gate_words < 0:
@@ -137,7 +144,7 @@ def mapping_config(args: argparse.Namespace):
     if centres < 1:
         raise MaceError(f"--decoder-centres must be >= 1, got {centres}")
     return dataclasses.replace(d, train=train, buffer=buffer, width=args.width, blocks=args.blocks, seed=args.seed,
-                               overlap=args.overlap, triangulation=triangulation,
+                               overlap=args.overlap, triangulation=triangulation, shared_start=args.shared_start,
                                decoder_centres=centres, landmarks=not getattr(args, "no_landmarks", False),
                                gate=dataclasses.replace(d.gate, iterations=args.gate_iterations, words=args.gate_words,
                                                          knn=args.gate_knn, vote_power=args.gate_vote_power),

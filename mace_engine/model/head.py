@@ -84,6 +84,30 @@ class ExpertHead(nn.Module):
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    @torch.no_grad()
+    def start_from(self, other: "ExpertHead") -> None:
+        """Copy ``other``'s weights (same width and blocks; any centres): every layer as it is, and each of
+        this head's centre logits from ``other``'s logit of the centre nearest to it, so that a point which
+        ``other`` put near a centre starts near the same place here (the mixture over this head's centres
+        only, renormalised by the softmax)."""
+        mine = self.state_dict()
+        theirs = {k: v for k, v in other.state_dict().items() if k in mine and k != "centres"}
+        for k, v in theirs.items():
+            if k.startswith("fc3."):
+                continue
+            if v.shape != mine[k].shape:
+                raise ValueError(f"start_from: {k} is {tuple(v.shape)} in the other head, {tuple(mine[k].shape)} here")
+            mine[k].copy_(v)
+        for name in ("weight", "bias"):
+            src, dst = getattr(other.fc3, name), getattr(self.fc3, name)
+            dst[:4] = src[:4]
+            if self.cfg.n_centres > 1:
+                if other.cfg.n_centres > 1:
+                    near_N = torch.cdist(self.centres, other.centres).argmin(dim=1)
+                    dst[4:] = src[4:][near_N]
+                else:  # one centre there: every logit equal, the mixture starts at this head's centres' mean
+                    dst[4:] = 0
+
 
 def _lin(conv: nn.Conv2d, x_NC: torch.Tensor) -> torch.Tensor:
     return F.linear(x_NC, conv.weight.view(conv.out_channels, conv.in_channels), conv.bias)

@@ -3,9 +3,10 @@
 One expert is ACE (with or without the position decoder). K > 1 is MACE: k-means regions of the mapping
 cameras, one expert pretrained per region (each with its own decoder centres), a gate trained toward
 the best expert per image with ALF-LB balancing, then gate and experts fine-tuned jointly. The iteration
-budget ``train.iterations`` is shared so that mapping costs about one ACE map: experts get
-(1 - joint_fraction) x I / K iterations each, the joint phase joint_fraction x I / K steps (each step runs
-all K experts).
+budget ``train.iterations`` = I is shared so that mapping costs about one ACE map: of the experts'
+(1 - joint_fraction) x I steps, ``shared_start`` go first to one head over every mapping frame, which each
+expert then starts from, and the rest are split evenly among the K experts; the joint phase takes
+joint_fraction x I / K steps (each step runs all K experts).
 """
 from __future__ import annotations
 
@@ -57,6 +58,11 @@ class MapConfig:
     gate: GateTrainConfig = field(default_factory=GateTrainConfig)
     joint: JointConfig = field(default_factory=JointConfig)
     joint_fraction: float = 0.2
+    #: MACE: the share of the experts' budget spent first on one head over every mapping frame, which each
+    #: expert then starts from (``ExpertHead.start_from``) instead of from random weights. 0: none. Default
+    #: town, K = 4, 0.5: 73.3 -> 85.0 % within 25 cm / 2 deg at 1200 iterations, 100 -> 97.5 % at 6000
+    #: (docs/results/LOG.md, "A shared start for the experts").
+    shared_start: float = 0.0
     #: Border margin of the regions (``partition.region_frames``): an expert also trains on the other
     #: regions' frames within ``1 + overlap`` times their own centre's distance of its centre. 0: disjoint.
     overlap: float = 0.0
@@ -178,19 +184,23 @@ def build_map(capture: Capture, cfg: MapConfig, out: Path | None = None) -> Scen
 
 
 def _train_expert(encoder, buf: TrainingBuffer, positions: np.ndarray, frame_ids: np.ndarray | None, cfg: MapConfig,
-                  iterations: int, stats: dict, k: int = 0) -> ExpertHead:
-    """One expert on the cells of ``frame_ids`` (all frames when None), decoder centres from their cameras."""
+                  iterations: int, stats: dict, k: int = 0, start: ExpertHead | None = None,
+                  history: str = "expert_history", task: str | None = None) -> ExpertHead:
+    """One expert on the cells of ``frame_ids`` (all frames when None), decoder centres from their cameras;
+    from ``start``'s weights when given, else random ones."""
     pos = positions if frame_ids is None else positions[frame_ids]
     centres = decoder_centres(pos, cfg.decoder_centres, cfg.seed)
     head = ExpertHead(HeadConfig(encoder.channels, cfg.width, cfg.blocks, len(centres)), centres)
+    if start is not None:
+        head.start_from(start)
     rows = None
     if frame_ids is not None:
         in_cluster = torch.zeros(int(buf.frame_V.max()) + 1, dtype=torch.bool)
         in_cluster[torch.as_tensor(frame_ids)] = True
         rows = torch.nonzero(in_cluster[buf.frame_V[buf.view_N]]).squeeze(1)
     train_cfg = replace(cfg.train, iterations=iterations, seed=cfg.train.seed + k)
-    log_ = train_head(head, buf, train_cfg, rows=rows, task=f"train expert {k}")
-    stats.setdefault("expert_history", []).append(log_.history)
+    log_ = train_head(head, buf, train_cfg, rows=rows, task=task or f"train expert {k}")
+    stats.setdefault(history, []).append(log_.history)
     return head
 
 
@@ -198,8 +208,16 @@ def _train_mace(encoder, buf: TrainingBuffer, frames, positions: np.ndarray, lab
                 members: list[np.ndarray], cfg: MapConfig, stats: dict) -> tuple[list[ExpertHead], dict, np.ndarray]:
     """``members``: the frames each expert pretrains on (its region's, plus the border margin's)."""
     K = int(labels.max()) + 1
-    per_expert = max(1, round((1 - cfg.joint_fraction) * cfg.train.iterations / K))
-    heads = [_train_expert(encoder, buf, positions, members[k], cfg, per_expert, stats, k) for k in range(K)]
+    budget = (1 - cfg.joint_fraction) * cfg.train.iterations
+    shared = round(cfg.shared_start * budget)
+    per_expert = max(1, round((budget - shared) / K))
+    start = None
+    if shared > 0:
+        t = time.perf_counter()
+        start = _train_expert(encoder, buf, positions, None, cfg, shared, stats, K, history="shared_history",
+                              task="train the experts' shared start")
+        stats["shared_s"] = time.perf_counter() - t
+    heads = [_train_expert(encoder, buf, positions, members[k], cfg, per_expert, stats, k, start) for k in range(K)]
     t = time.perf_counter()
     words_WC = visual_words(buf.feats_NC, cfg.gate.words, cfg.seed) if cfg.gate.words else None
     emb = image_embeddings(encoder, frames, cfg.buffer.short_side, cfg.buffer.min_cell_std, words_WC)
