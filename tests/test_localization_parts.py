@@ -110,6 +110,17 @@ def test_an_expert_started_from_a_shared_head_predicts_what_it_did():
     assert shared.res3_conv1.weight.abs().sum() > 0
     with pytest.raises(ValueError, match="head_skip.weight is"):
         ExpertHead(HeadConfig(16, 64, 1, 5), centres_N3[:5]).start_from(shared)
+    # Mismatched decoders, as the docstring says: one centre there -> this head's centres' mean; one centre
+    # here -> the other head's offset around this head's one centre.
+    ace = ExpertHead(HeadConfig(16, 32, 1, 1), centres_N3[:1])
+    ace.start_from(shared)
+    offset_M3 = ace.points(x_MC) - centres_N3[:1]
+    many = ExpertHead(HeadConfig(16, 32, 1, 5), centres_N3[:5])
+    many.start_from(ace)
+    assert torch.allclose(many.points(x_MC), offset_M3 + centres_N3[:5].mean(0), atol=1e-4)
+    offset_only = ExpertHead(HeadConfig(16, 32, 1, 20), torch.zeros(20, 3))  # every centre at 0: the offset
+    offset_only.start_from(shared)
+    assert torch.allclose(offset_M3, offset_only.points(x_MC), atol=1e-5)
 
 
 def test_decoder_output_is_a_convex_combination_plus_offset():

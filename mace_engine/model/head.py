@@ -86,15 +86,17 @@ class ExpertHead(nn.Module):
 
     @torch.no_grad()
     def start_from(self, other: "ExpertHead") -> None:
-        """Copy ``other``'s weights (same width and blocks; any centres): every layer as it is, and each of
-        this head's centre logits from ``other``'s logit of the centre nearest to it, so that a point which
-        ``other`` put near a centre starts near the same place here (the mixture over this head's centres
-        only, renormalised by the softmax)."""
+        """Copy ``other``'s weights (same width and blocks; the centres may differ): every layer as it is,
+        and each of this head's centre logits from ``other``'s logit of the centre nearest to it, so that a
+        point which ``other`` put near a centre starts near the same place here (the mixture over this
+        head's centres only, renormalised by the softmax). Mismatched decoders: several centres here and
+        one there give equal logits (the mixture starts at this head's centres' mean); one centre here and
+        several there copy the offset and scale only (the point moves to this head's one centre)."""
         mine = self.state_dict()
-        theirs = {k: v for k, v in other.state_dict().items() if k in mine and k != "centres"}
+        # fc3 is copied row by row below; the centres stay this head's own.
+        theirs = {k: v for k, v in other.state_dict().items()
+                  if k in mine and k != "centres" and not k.startswith("fc3.")}
         for k, v in theirs.items():
-            if k.startswith("fc3."):
-                continue
             if v.shape != mine[k].shape:
                 raise ValueError(f"start_from: {k} is {tuple(v.shape)} in the other head, {tuple(mine[k].shape)} here")
             mine[k].copy_(v)
@@ -105,7 +107,7 @@ class ExpertHead(nn.Module):
                 if other.cfg.n_centres > 1:
                     near_N = torch.cdist(self.centres, other.centres).argmin(dim=1)
                     dst[4:] = src[4:][near_N]
-                else:  # one centre there: every logit equal, the mixture starts at this head's centres' mean
+                else:  # one centre there: every logit equal
                     dst[4:] = 0
 
 
