@@ -126,11 +126,12 @@ def _subpixel_text(config: dict) -> str:
 def _training_line(config: dict) -> str:
     """``, 6000 iterations in float32`` from a map's recorded config (older maps lack the precision), plus
     ``, experts from a shared start (50 %)`` for a MACE map whose experts started from one shared head."""
-    train = config.get("map", {}).get("train", {})
+    map_config = config.get("map", {})
+    train = map_config.get("train", {})
     if "iterations" not in train:
         return ""
     precision = {True: " in bf16", False: " in float32"}.get(train.get("bf16"), "")
-    shared = config.get("map", {}).get("shared_start", 0) if config.get("experts", 1) > 1 else 0
+    shared = map_config.get("shared_start", 0) if config.get("experts", 1) > 1 else 0
     start = f", experts from a shared start ({100 * shared:.0f} %)" if shared else ""
     return f", {train['iterations']} iterations{precision}{start}"
 

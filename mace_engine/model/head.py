@@ -100,15 +100,13 @@ class ExpertHead(nn.Module):
             if v.shape != mine[k].shape:
                 raise ValueError(f"start_from: {k} is {tuple(v.shape)} in the other head, {tuple(mine[k].shape)} here")
             mine[k].copy_(v)
+        near_N = (torch.cdist(self.centres, other.centres).argmin(dim=1)
+                  if self.cfg.n_centres > 1 and other.cfg.n_centres > 1 else None)
         for name in ("weight", "bias"):
             src, dst = getattr(other.fc3, name), getattr(self.fc3, name)
             dst[:4] = src[:4]
-            if self.cfg.n_centres > 1:
-                if other.cfg.n_centres > 1:
-                    near_N = torch.cdist(self.centres, other.centres).argmin(dim=1)
-                    dst[4:] = src[4:][near_N]
-                else:  # one centre there: every logit equal
-                    dst[4:] = 0
+            if self.cfg.n_centres > 1:  # one centre there: every logit equal
+                dst[4:] = src[4:][near_N] if near_N is not None else 0
 
 
 def _lin(conv: nn.Conv2d, x_NC: torch.Tensor) -> torch.Tensor:
