@@ -92,7 +92,8 @@ def test_an_expert_started_from_a_shared_head_predicts_what_it_did():
     """``start_from`` copies every layer and gives each of the new head's centres the logit of the other
     head's nearest centre: with the same centres the two heads agree exactly; with a region's subset (the
     nearest of the shared head's centres, 1 cm off) they agree on the points the shared head put near that
-    subset, and the new head is a copy, not a view."""
+    subset, and the new head is a copy, not a view; a head with other layers (blocks, a skip conv) is refused
+    rather than left partly random."""
     gen = torch.Generator().manual_seed(0)
     centres_N3 = torch.randn(20, 3, generator=gen) * 10
     shared = ExpertHead(HeadConfig(16, 32, 1, 20), centres_N3)
@@ -110,6 +111,13 @@ def test_an_expert_started_from_a_shared_head_predicts_what_it_did():
     assert shared.res3_conv1.weight.abs().sum() > 0
     with pytest.raises(ValueError, match="head_skip.weight is"):
         ExpertHead(HeadConfig(16, 64, 1, 5), centres_N3[:5]).start_from(shared)
+    with pytest.raises(ValueError, match=r"2 residual blocks and width 32 here, 1 and 32 there\): only here 1c0.b"):
+        ExpertHead(HeadConfig(16, 32, 2, 5), centres_N3[:5]).start_from(shared)
+    with pytest.raises(ValueError, match=r"only here -; only there 0c0.bias"):
+        ExpertHead(HeadConfig(16, 32, 0, 5), centres_N3[:5]).start_from(shared)
+    narrow = ExpertHead(HeadConfig(32, 16, 1, 20), centres_N3)
+    with pytest.raises(ValueError, match=r"only here -; only there head_skip.bias"):  # width = input: no skip conv
+        ExpertHead(HeadConfig(32, 32, 1, 5), centres_N3[:5]).start_from(narrow)
     # Mismatched decoders, as the docstring says: one centre there -> this head's centres' mean; one centre
     # here -> the other head's offset around this head's one centre.
     ace = ExpertHead(HeadConfig(16, 32, 1, 1), centres_N3[:1])

@@ -86,16 +86,22 @@ class ExpertHead(nn.Module):
 
     @torch.no_grad()
     def start_from(self, other: "ExpertHead") -> None:
-        """Copy ``other``'s weights (same width and blocks; the centres may differ): every layer as it is,
-        and each of this head's centre logits from ``other``'s logit of the centre nearest to it, so that a
-        point which ``other`` put near a centre starts near the same place here (the mixture over this
-        head's centres only, renormalised by the softmax). Mismatched decoders: several centres here and
-        one there give equal logits (the mixture starts at this head's centres' mean); one centre here and
-        several there copy the offset and scale only (the point moves to this head's one centre)."""
+        """Copy ``other``'s weights (the same input, width and blocks, else ValueError; the centres may
+        differ): every layer as it is, and each of this head's centre logits from ``other``'s logit of the
+        centre nearest to it, so that a point which ``other`` put near a centre starts near the same place
+        here (the mixture over this head's centres only, renormalised by the softmax). Mismatched decoders:
+        several centres here and one there give equal logits (the mixture starts at this head's centres'
+        mean); one centre here and several there copy the offset and scale only (the point moves to this
+        head's one centre)."""
         mine = self.state_dict()
         # fc3 is copied row by row below; the centres stay this head's own.
-        theirs = {k: v for k, v in other.state_dict().items()
-                  if k in mine and k != "centres" and not k.startswith("fc3.")}
+        other_state = other.state_dict()
+        theirs = {k: v for k, v in other_state.items() if k != "centres" and not k.startswith("fc3.")}
+        here, there = sorted(set(mine) - set(other_state)), sorted(set(theirs) - set(mine))
+        if here or there:  # a layer only one head has would stay random, or be dropped, without a word
+            raise ValueError(f"start_from: the heads' layers differ ({self.cfg.blocks} residual blocks and width "
+                             f"{self.cfg.width} here, {other.cfg.blocks} and {other.cfg.width} there): only here "
+                             f"{', '.join(here[:3]) or '-'}; only there {', '.join(there[:3]) or '-'}")
         for k, v in theirs.items():
             if v.shape != mine[k].shape:
                 raise ValueError(f"start_from: {k} is {tuple(v.shape)} in the other head, {tuple(mine[k].shape)} here")
