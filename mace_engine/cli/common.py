@@ -78,7 +78,7 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                    help="MACE: spend this share of the experts' steps first on one head over every mapping frame, "
                         "which each expert then starts from; 0 = experts from random weights. 0.5 helps small budgets "
                         "(default town, K = 4, within 25 cm / 2 deg: 73 -> 85 %% at 1200 iterations, 97.5 -> 99.2 %% "
-                        "at 3000), costs 2 queries of 120 at 4500 and 2-3 at the default 6000 (two seeds) "
+                        "at 3000), costs 0-2 queries of 120 at 4500 and 2-3 at the default 6000 (two seeds) "
                         f"(default {d.shared_start:g})")
     p.add_argument("--gate-words", type=int, default=d.gate.words, metavar="W",
                    help="MACE: visual words of the gate's image embedding (VLAD of the cells over W words, k-means "
