@@ -93,15 +93,14 @@ class ExpertHead(nn.Module):
         several centres here and one there give equal logits (the mixture starts at this head's centres'
         mean); one centre here and several there copy the offset and scale only (the point moves to this
         head's one centre)."""
-        mine = self.state_dict()
-        # fc3 is copied row by row below; the centres stay this head's own.
-        other_state = other.state_dict()
-        theirs = {k: v for k, v in other_state.items() if k != "centres" and not k.startswith("fc3.")}
-        here, there = sorted(set(mine) - set(other_state)), sorted(set(theirs) - set(mine))
+        mine, other_state = self.state_dict(), other.state_dict()
+        here, there = sorted(set(mine) - set(other_state)), sorted(set(other_state) - set(mine))
         if here or there:  # a layer only one head has would stay random, or be dropped, without a word
             raise ValueError(f"start_from: the heads' layers differ ({self.cfg.blocks} residual blocks and width "
                              f"{self.cfg.width} here, {other.cfg.blocks} and {other.cfg.width} there): only here "
                              f"{', '.join(here[:3]) or '-'}; only there {', '.join(there[:3]) or '-'}")
+        # fc3 is copied row by row below; the centres stay this head's own.
+        theirs = {k: v for k, v in other_state.items() if k != "centres" and not k.startswith("fc3.")}
         for k, v in theirs.items():
             if v.shape != mine[k].shape:
                 raise ValueError(f"start_from: {k} is {tuple(v.shape)} in the other head, {tuple(mine[k].shape)} here")
