@@ -3,9 +3,12 @@
 usd-core trusts what a file says: of 240 seeded damages to our own 6 KB ``.usdc`` file, 2 made it crash with
 SIGSEGV and 5 made it take 8-32 s and up to 16 GB before it reported the file corrupt (session 47). In Blender
 either loses the user's unsaved work. The child (``python -m export.usd_process FILE OUT``, the same
-interpreter and ``sys.path``) reads the file under a memory ceiling (:mod:`export.memory_cap`) and hands back
-the arrays in ``OUT/splats.npz`` and the cameras in ``OUT/cameras.json``; a crash, a read over the ceiling or a
-hang becomes an ``AssetError`` naming the file. The price is the child's start (about 0.4 s) and one copy of the
+interpreter and ``sys.path``) reads the file under a memory ceiling and hands back the arrays in
+``OUT/splats.npz`` and the cameras in ``OUT/cameras.json``; a crash, a read over the ceiling or a hang becomes an
+``AssetError`` naming the file. The ceiling is held twice: on Linux by the child's address-space limit
+(:mod:`export.memory_cap`: the allocation fails at once and USD says why), everywhere by this process watching
+the child's memory (:mod:`export.process_memory`) and stopping it past the same headroom plus what the child's
+own Python, numpy and USD take. The price is the child's start (about 0.4 s) and one copy of the
 arrays through a temporary file. In Blender (2.91 and newer) ``sys.executable`` is its bundled Python, not the
 Blender binary; where it cannot be started the read falls back to this process, with a warning.
 """
@@ -25,6 +28,8 @@ import numpy as np
 
 from .cameras import CameraRecord, camera_from_dict
 from .errors import AssetError
+from .memory_cap import LIMIT_ENV, GiB, address_space_cap, headroom_bytes
+from .process_memory import run_watched
 from .splats import SplatSet
 
 log = logging.getLogger(__name__)
@@ -33,6 +38,10 @@ ARRAYS = tuple(f.name for f in dataclasses.fields(SplatSet) if f.name != "meta")
 EXIT_ASSET_ERROR, EXIT_NO_USD = 3, 4
 SECONDS_BASE, SECONDS_PER_MB = 120.0, 1.0  # a sound 250 MB file reads in about 3.5 s
 CRASHED = "USD crashed reading it"  # how a crash of the child begins its error (scripts/damaged_inputs.py counts them)
+# What the child holds besides the read: its Python, numpy and USD take 0.11 GiB resident and 0.64 GiB of address
+# space (session 63). Above the address-space limit's headroom, so that on Linux that limit, with USD's own
+# message, acts first.
+CHILD_BASE = 1 * GiB
 
 
 def read_in_child(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
@@ -41,14 +50,19 @@ def read_in_child(path: Path) -> tuple[SplatSet, list[CameraRecord]]:
     timeout = SECONDS_BASE + SECONDS_PER_MB * path.stat().st_size / 1e6
     root = str(Path(__file__).resolve().parents[1])  # the folder holding export/, in a clone or an extension
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *(p for p in sys.path if p and os.path.isdir(p))]))
+    headroom = headroom_bytes(path)
+    ceiling = None if headroom is None else headroom + CHILD_BASE
     with tempfile.TemporaryDirectory(prefix="mace-usd-") as tmp:
         try:
-            r = subprocess.run([sys.executable, "-m", "export.usd_process", str(path.resolve()), tmp], env=env,
-                               capture_output=True, text=True, errors="replace", timeout=timeout)
+            r = run_watched([sys.executable, "-m", "export.usd_process", str(path.resolve()), tmp], ceiling,
+                            timeout, env=env)
         except subprocess.TimeoutExpired:
             raise AssetError(path, f"USD did not finish reading it in {timeout:.0f} s") from None
         except OSError as e:  # an embedding Python whose sys.executable cannot be started
             return _read_here_instead(path, f"{sys.executable} cannot start: {e}")
+        if r.over_ceiling:
+            raise AssetError(path, f"USD took more than {ceiling / GiB:.1f} GiB reading it and was stopped: the file "
+                                   f"is damaged, or set {LIMIT_ENV} to allow more or 0 for no limit")
         out = Path(tmp)
         _relog(out, path)
         if r.returncode == 0:
@@ -135,7 +149,6 @@ def main(argv: list[str]) -> int:
     _no_core_file()
     try:
         from . import usd
-        from .memory_cap import address_space_cap, headroom_bytes
 
         usd.require_pxr()
     except ImportError as e:

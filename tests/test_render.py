@@ -187,6 +187,60 @@ def test_splat_lands_on_its_pixel_and_behind_camera_is_culled():
     assert o.depth_HW[7, 10].item() == pytest.approx(0.9 * 4.0)
 
 
+def wide_scene(n=3000, seed=0, dtype=torch.float64):
+    """Gaussians all around the camera of ``camera()`` (behind it, beside it, at the near plane), a tenth of them
+    big (up to 1.5 m): most cannot reach the image, some reach it from outside it."""
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g, dtype=dtype) - 0.5) * torch.tensor([24.0, 20.0, 20.0], dtype=dtype)
+    means[:, 2] += 4.0
+    scales = torch.rand(n, 3, generator=g, dtype=dtype) * 0.3 + 0.02
+    scales[::10] *= 5.0
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    opac = torch.rand(n, generator=g, dtype=dtype) * 0.8 + 0.1
+    return Gaussians(means, quats, scales, opac, torch.randn(n, 4, 3, generator=g, dtype=dtype) * 0.4)
+
+
+def test_the_view_cull_keeps_every_gaussian_project_draws():
+    from mace_engine.render.projection import could_be_visible
+
+    c2w, K, W, H = camera()
+    w2c = torch.linalg.inv(c2w)
+    for seed in range(5):
+        g = wide_scene(seed=seed)
+        valid = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K, W, H).valid_N
+        keep = could_be_visible(g.means_N3, g.scales_N3, w2c, K, W, H)
+        assert valid.sum() > 50 and not (valid & ~keep).any()
+        assert keep.float().mean() < 0.5  # and it drops most of what cannot be seen
+        # how loose it is: kept but not drawn, within a few times what is drawn
+        assert (keep & ~valid).sum() < 3 * valid.sum()
+
+
+def test_a_culled_render_draws_what_the_whole_set_draws():
+    """The fast path renders only the Gaussians that could reach the view: the same image, alpha, depth and
+    gradients (zero for the rest) as rendering every one of them (the cull off)."""
+    from mace_engine.render.projection import could_be_visible
+
+    g = wide_scene(seed=7)
+    c2w, K, W, H = camera()
+    assert could_be_visible(g.means_N3, g.scales_N3, torch.linalg.inv(c2w), K, W, H).float().mean() < 0.5
+    params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
+    for p in params:
+        p.requires_grad_(True)
+    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    outs = []
+    for cull in (True, False):
+        o = render(g, c2w, K, W, H, cull=cull)
+        grads = torch.autograd.grad((o.image_HW3 * weights).sum() + o.alpha_HW.sum() + o.depth_HW.sum(), params)
+        outs.append((o, grads))
+    (a, ga), (b, gb) = outs
+    assert a.n_visible == b.n_visible > 50 and (a.alpha_HW > 0.5).float().mean() > 0.3
+    for x, y in ((a.image_HW3, b.image_HW3), (a.alpha_HW, b.alpha_HW), (a.depth_HW, b.depth_HW)):
+        torch.testing.assert_close(x, y, atol=1e-12, rtol=0)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-9)
+    assert (ga[0].abs().sum(-1) > 0).float().mean() < 0.5  # the culled ones' gradients are there, and zero
+
+
 def test_bench_raster_times_both_paths(tmp_path):
     """``mace bench raster`` on a small case: plain and fast rows side by side (it checks they draw the same
     image); a malformed list is refused, naming the option."""
@@ -204,7 +258,13 @@ def test_bench_raster_times_both_paths(tmp_path):
     assert [(r["layers"], r["path"]) for r in rows] == [(1, "plain"), (1, "fast"), (4, "plain"), (4, "fast")]
     assert rows[3]["gaussians"] == 4 * 40 * 32 and all(rows[i]["speedup_vs_plain"] > 0 for i in (1, 3))
     assert "speedup_vs_plain" in (tmp_path / "raster.md").read_text()
-    for bad in (["--resolutions", "320"], ["--layers", "1,zero"], ["--tiles", "0"]):
+    args = parser.parse_args(["bench", "raster", "--resolutions", "40x32", "--layers", "4", "--reps", "1",
+                              "--outside", "3", "--json", str(out)])
+    assert args.func(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["outside"], r["path"]) for r in rows] == [(3, "fast, no cull"), (3, "fast")]
+    assert rows[1]["gaussians"] == 4 * 4 * 40 * 32 and rows[1]["speedup_vs_no_cull"] > 0
+    for bad in (["--resolutions", "320"], ["--layers", "1,zero"], ["--tiles", "0"], ["--outside", "-1"]):
         args = parser.parse_args(["bench", "raster", *bad])
         with pytest.raises(MaceError, match=bad[0]):
             args.func(args)

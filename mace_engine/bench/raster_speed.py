@@ -6,7 +6,10 @@ The scenes: every pixel back-projected onto a slanted wall 4..8 m away, each Gau
 half wide (the head's footprint), random colours; the loss is an L1 to a random image.
 - 1 layer, opacity 0.7: one Gaussian per pixel, the splat head's output for one view.
 - 8 layers 5 cm apart, opacity 0.97: about what a merged, fused scene puts behind each pixel (the fox's
-  merged.ply: 1.1M Gaussians for a 427x240 view, median opacity 0.97), the set ``mace splat`` polishes."""
+  merged.ply: 1.1M Gaussians for a 427x240 view, median opacity 0.97), the set ``mace splat`` polishes.
+- ``outside`` = F: F more copies of the scene beside the view, out of it, as a big scene's merged set is to one
+  of its views (the default town's: 4.9M Gaussians, 76,800 pixels a view). There the fast path with its view
+  cull is timed against the same path without it (the plain path is not run)."""
 from __future__ import annotations
 
 import platform
@@ -20,7 +23,7 @@ RESOLUTIONS = ((160, 120), (320, 240), (640, 480))
 LAYERS = (1, 8)
 
 
-def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1):
+def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1, outside: int = 0):
     g = torch.Generator().manual_seed(seed)
     f = 0.8 * width
     K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
@@ -31,7 +34,10 @@ def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1):
         uu, vv = u + 0.5 * (layer % 2), v + 0.5 * ((layer // 2) % 2)
         z = 4.0 + 4.0 * uu / width + 0.05 * layer  # slanted wall
         parts.append(torch.stack([(uu - K[0, 2]) / f * z, (vv - K[1, 2]) / f * z, z], -1).reshape(-1, 3))
-    means = torch.cat(parts)
+    wall = torch.cat(parts)
+    # copies beside the view, alternately left and right, 12 m apart: the view is 10 m wide at the wall's back
+    shifts = [12.0 * (k // 2 + 1) * (1 if k % 2 == 0 else -1) for k in range(outside)]
+    means = torch.cat([wall] + [wall + torch.tensor([dx, 0.0, 0.0]) for dx in shifts])
     n = means.shape[0]
     scales = (0.75 * means[:, 2:3] / f).repeat(1, 3) * (0.8 + 0.4 * torch.rand(n, 3, generator=g))
     quats = torch.randn(n, 4, generator=g)
@@ -40,8 +46,9 @@ def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1):
     return Gaussians(means, quats, scales, torch.full((n,), opacity), sh), K, torch.rand(height, width, 3, generator=g)
 
 
-def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int = 1, fast: bool = True) -> dict:
-    g, K, target = wall_scene(width, height, layers=layers)
+def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int = 1, fast: bool = True,
+              outside: int = 0, cull: bool = True) -> dict:
+    g, K, target = wall_scene(width, height, layers=layers, outside=outside)
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
         p.requires_grad_(True)
@@ -49,7 +56,7 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int
 
     def step():
         t0 = time.perf_counter()
-        out = render(g, c2w, K, width, height, tile=tile, fast=fast)
+        out = render(g, c2w, K, width, height, tile=tile, fast=fast, cull=cull)
         loss = (out.image_HW3 - target).abs().mean()
         t1 = time.perf_counter()
         loss.backward()
@@ -60,8 +67,9 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int
 
     step()  # warm-up
     fw, bw, loss = zip(*[step() for _ in range(reps)])
-    return {"width": width, "height": height, "layers": layers, "gaussians": len(g.opacities_N), "tile": tile,
-            "path": "fast" if fast else "plain", "forward_s": min(fw), "backward_s": min(bw),
+    path = ("fast" if cull else "fast, no cull") if fast else "plain"
+    return {"width": width, "height": height, "layers": layers, "outside": outside, "gaussians": len(g.opacities_N),
+            "tile": tile, "path": path, "forward_s": min(fw), "backward_s": min(bw),
             "total_s": min(a + b for a, b in zip(fw, bw)), "loss": loss[0]}
 
 
@@ -72,15 +80,24 @@ PLAIN_MAX_GAUSSIANS = 1_000_000
 
 
 def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: int = 3,
-                     plain_max_gaussians: int = PLAIN_MAX_GAUSSIANS) -> dict:
+                     plain_max_gaussians: int = PLAIN_MAX_GAUSSIANS, outside=(0,)) -> dict:
     rows = []
     for (w, h) in resolutions:
         for n in layers:
             for t in tiles:
+                for f in (f for f in outside if f > 0):
+                    whole = time_step(w, h, reps, t, n, outside=f, cull=False)
+                    culled = time_step(w, h, reps, t, n, outside=f)
+                    if abs(whole["loss"] - culled["loss"]) > 1e-5 * max(1.0, abs(whole["loss"])):
+                        raise AssertionError(f"the view cull changes the image at {w}x{h}, {n} layers, {f} outside")
+                    culled["speedup_vs_no_cull"] = whole["total_s"] / culled["total_s"]
+                    rows += [whole, culled]
+                if 0 not in outside:
+                    continue
                 fast = time_step(w, h, reps, t, n, fast=True)
                 if fast["gaussians"] > plain_max_gaussians:
-                    rows += [{"width": w, "height": h, "layers": n, "gaussians": fast["gaussians"], "tile": t,
-                              "path": "plain (not run: memory)"}, fast]
+                    rows += [{"width": w, "height": h, "layers": n, "outside": 0, "gaussians": fast["gaussians"],
+                              "tile": t, "path": "plain (not run: memory)"}, fast]
                     continue
                 plain = time_step(w, h, reps, t, n, fast=False)
                 if abs(plain["loss"] - fast["loss"]) > 1e-5 * max(1.0, abs(plain["loss"])):
@@ -88,8 +105,8 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
                                          f"loss {fast['loss']} vs {plain['loss']}")
                 fast["speedup_vs_plain"] = plain["total_s"] / fast["total_s"]
                 rows += [plain, fast]
-    base = next((r for r in rows if (r["width"], r["height"], r["layers"], r["path"]) == (320, 240, 1, "fast")
-                 and r["tile"] == 4), rows[0])
+    base = next((r for r in rows if (r["width"], r["height"], r["layers"], r["outside"], r["path"])
+                 == (320, 240, 1, 0, "fast") and r["tile"] == 4), rows[0])
     for r in rows:
         if "total_s" in r:
             r["vs_320x240_1_layer_fast"] = r["total_s"] / base["total_s"]
@@ -97,8 +114,10 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
             "notes": [f"forward + backward of an L1 loss, best of {reps}; both paths in this one run draw the same "
                       "image (the loss is checked); target for 320x240, 1 layer: <= 1.0 s",
                       f"the plain path is not run above {plain_max_gaussians:,} Gaussians (its autograd "
-                      "intermediates outgrow memory)"]}
+                      "intermediates outgrow memory)",
+                      "outside F: the scene plus F copies of it beside the view; the fast path with and without "
+                      "its view cull (the same image: the loss is checked)"]}
 
 
-COLUMNS = ["width", "height", "layers", "gaussians", "tile", "path", "forward_s", "backward_s", "total_s",
-           "speedup_vs_plain", "vs_320x240_1_layer_fast"]
+COLUMNS = ["width", "height", "layers", "outside", "gaussians", "tile", "path", "forward_s", "backward_s", "total_s",
+           "speedup_vs_plain", "speedup_vs_no_cull", "vs_320x240_1_layer_fast"]

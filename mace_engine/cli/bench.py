@@ -77,6 +77,9 @@ def register(sub) -> None:
     r.add_argument("--tiles", default="4", help="tile sizes to compare (default 4, the engine's)")
     r.add_argument("--layers", default="1,8", help="Gaussians behind each pixel, per scene (default 1,8)")
     r.add_argument("--resolutions", default="160x120,320x240,640x480", help="WxH list")
+    r.add_argument("--outside", default="0", help="copies of each scene beside the view, out of it, per scene: "
+                                                  "0 times the fast path against the plain one, F > 0 the fast "
+                                                  "path with its view cull against it without (default 0)")
     _outputs(r)
     r.set_defaults(func=run_raster)
 
@@ -135,13 +138,14 @@ def run_raster(args: argparse.Namespace) -> int:
 
     data = run_raster_bench(resolutions=_int_list("--resolutions", args.resolutions, per_item=2),
                             tiles=_int_list("--tiles", args.tiles), layers=_int_list("--layers", args.layers),
-                            reps=_int_list("--reps", str(args.reps))[0])
+                            reps=_int_list("--reps", str(args.reps))[0],
+                            outside=_int_list("--outside", args.outside, least=0))
     print(write_report(data, COLUMNS, args.json, args.markdown, "CPU Gaussian rasterizer, forward + backward"))
     return 0
 
 
-def _int_list(option: str, text: str, per_item: int = 1) -> tuple:
-    """"4,8" -> (4, 8); with ``per_item=2``, "320x240,640x480" -> ((320, 240), (640, 480)). Positive only."""
+def _int_list(option: str, text: str, per_item: int = 1, least: int = 1) -> tuple:
+    """"4,8" -> (4, 8); with ``per_item=2``, "320x240,640x480" -> ((320, 240), (640, 480)). ``least`` and up."""
     from mace_engine.errors import MaceError
 
     items = []
@@ -151,8 +155,8 @@ def _int_list(option: str, text: str, per_item: int = 1) -> tuple:
             values = tuple(int(p) for p in parts)
         except ValueError:
             values = ()
-        if len(values) != per_item or min(values) < 1:
-            shape = "WxH" if per_item == 2 else "a positive integer"
+        if len(values) != per_item or min(values) < least:
+            shape = "WxH" if per_item == 2 else ("a positive integer" if least == 1 else f"an integer >= {least}")
             raise MaceError(f"{option}: {item.strip()!r} is not {shape} (give a comma-separated list)")
         items.append(values if per_item > 1 else values[0])
     return tuple(items)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mace_engine.render.projection import project
+from mace_engine.render.projection import could_be_visible, project
 from mace_engine.render.rasterize import rasterize
 from mace_engine.render.reference import rasterize_dense
 from mace_engine.render.sh import eval_sh
@@ -32,17 +32,26 @@ class RenderOutput:
     n_visible: int
 
 
+#: Below this share of Gaussians that could be seen, ``render`` projects only those: indexing them (and scattering
+#: their gradients back) costs less than projecting the rest. A view's own splats (the head's case) are all in it.
+CULL_BELOW = 0.8
+
+
 def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
            background_3: torch.Tensor | None = None, tile: int = 4, dense: bool = False,
-           fast: bool = True) -> RenderOutput:
+           fast: bool = True, cull: bool = True) -> RenderOutput:
     """Render with camera-to-world ``c2w_44`` (OpenCV axes) and ``K_33`` (OpenCV pixels) at width x height.
-    ``dense=True`` uses the reference rasterizer (tests); ``fast=False`` the tiled path without its
-    pruning and hand-written backward (benchmarks)."""
+    ``dense=True`` uses the reference rasterizer over every Gaussian (tests); ``fast=False`` the tiled path
+    without its pruning, its hand-written backward and the view's cull (benchmarks). ``cull`` (fast path
+    only): first drop the Gaussians that cannot reach the image (``could_be_visible``), which draws the same
+    image with the same gradients, for less where a view sees a small part of the set."""
     dtype = g.means_N3.dtype
     c2w = c2w_44.to(dtype)
     R, t = c2w[:3, :3], c2w[:3, 3]
     w2c = torch.eye(4, dtype=dtype)
     w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
+    if cull and fast and not dense:
+        g = _in_view(g, w2c, K_33.to(dtype), width, height)
     p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_33.to(dtype), width, height)
     colors = eval_sh(g.sh_NK3, g.means_N3 - t)
     feats = torch.cat([colors, p.depths_N[:, None]], dim=1)  # depth rides along as a 4th channel
@@ -55,3 +64,13 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
     if background_3 is not None:
         image = image + (1 - alpha)[..., None] * background_3.to(dtype)
     return RenderOutput(image, alpha, out[..., 3], int(p.valid_N.sum()))
+
+
+def _in_view(g: Gaussians, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int) -> Gaussians:
+    """``g`` cut to the Gaussians that could draw a pixel of this view, where that is few enough to pay."""
+    n = len(g.opacities_N)
+    keep_N = could_be_visible(g.means_N3, g.scales_N3, w2c_44, K_33, width, height)
+    if n == 0 or int(keep_N.sum()) >= CULL_BELOW * n:
+        return g
+    idx = keep_N.nonzero().squeeze(1)
+    return Gaussians(g.means_N3[idx], g.quats_N4[idx], g.scales_N3[idx], g.opacities_N[idx], g.sh_NK3[idx])

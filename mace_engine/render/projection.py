@@ -6,6 +6,7 @@ scales linear (standard deviations, world units).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -34,6 +35,21 @@ def covariance_3d(quats_N4: torch.Tensor, scales_N3: torch.Tensor) -> torch.Tens
     return M @ M.transpose(1, 2)
 
 
+def _camera_frame(means_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int):
+    """Camera-frame centres (N, 3), their z with the culled set to 1 (safe to divide by), in front of the near
+    plane (bool), and x/z, y/z clamped as the Jacobian takes them: like the reference, to 1.3x the image's extent
+    around the principal point, so splats far outside the image do not get huge, distorted footprints."""
+    R, t = w2c_44[:3, :3], w2c_44[:3, 3]
+    cam_N3 = means_N3 @ R.T + t
+    z = cam_N3[:, 2]
+    front = z > NEAR
+    zs = torch.where(front, z, torch.ones_like(z))
+    fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
+    ux = (cam_N3[:, 0] / zs).clamp(-1.3 * (cx + 0.5) / fx, 1.3 * (width - 0.5 - cx) / fx)
+    uy = (cam_N3[:, 1] / zs).clamp(-1.3 * (cy + 0.5) / fy, 1.3 * (height - 0.5 - cy) / fy)
+    return cam_N3, zs, front, ux, uy
+
+
 @dataclass
 class Projected:
     means2d_N2: torch.Tensor  # pixels, OpenCV convention
@@ -45,16 +61,11 @@ class Projected:
 
 def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor,
             K_33: torch.Tensor, width: int, height: int) -> Projected:
-    R, t = w2c_44[:3, :3], w2c_44[:3, 3]
-    cam_N3 = means_N3 @ R.T + t
+    R = w2c_44[:3, :3]
+    cam_N3, zs, valid, ux, uy = _camera_frame(means_N3, w2c_44, K_33, width, height)
     z = cam_N3[:, 2]
-    valid = z > NEAR
-    zs = torch.where(valid, z, torch.ones_like(z))
     fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
-    # Like the reference, clamp x/z and y/z to 1.3x the image's extent (around the principal point) before
-    # the Jacobian, so splats far outside the image do not get huge, distorted footprints.
-    tx = (cam_N3[:, 0] / zs).clamp(-1.3 * (cx + 0.5) / fx, 1.3 * (width - 0.5 - cx) / fx) * zs
-    ty = (cam_N3[:, 1] / zs).clamp(-1.3 * (cy + 0.5) / fy, 1.3 * (height - 0.5 - cy) / fy) * zs
+    tx, ty = ux * zs, uy * zs
     zero = torch.zeros_like(zs)
     J_N23 = torch.stack([fx / zs, zero, -fx * tx / (zs * zs), zero, fy / zs, -fy * ty / (zs * zs)], -1).reshape(-1, 2, 3)
     # J R Sigma R^T J^T = (J R M)(J R M)^T with M = rot(q) diag(s): one small batched product, not three
@@ -77,3 +88,23 @@ def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Ten
         valid = valid & on_screen
         radii = torch.where(valid, radii, torch.zeros_like(radii))
     return Projected(means2d, z, conics, radii, valid)
+
+
+def could_be_visible(means_N3: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor,
+                     width: int, height: int) -> torch.Tensor:
+    """A superset of what ``project`` marks valid, at a fraction of its cost (no gradient, no covariance): which
+    Gaussians could draw a pixel. A big scene's view sees a few of them (the default town's merged set: 4.9M), and
+    ``project`` with its backward is what costs. Bound: the 2D covariance's largest eigenvalue is at most its
+    trace, ||J R M||_F^2 + 2 LOW_PASS_PX2 <= ||J||_F^2 sum(s^2) + 2 LOW_PASS_PX2 (R and the quaternion's rotation
+    keep norms), with J the same clamped Jacobian; so this radius is never smaller than ``project``'s (the tests
+    check it)."""
+    with torch.no_grad():
+        cam_N3, zs, keep, ux, uy = _camera_frame(means_N3, w2c_44, K_33, width, height)
+        fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
+        j_frob2 = (fx * fx * (1 + ux * ux) + fy * fy * (1 + uy * uy)) / (zs * zs)
+        # + sqrt(0.1): project's eigenvalue clamps its discriminant at 0.1 from below
+        bound = j_frob2 * (scales_N3 * scales_N3).sum(-1) + 2 * LOW_PASS_PX2 + math.sqrt(0.1)
+        radii = torch.ceil(CUTOFF_SIGMA * torch.sqrt(bound)) + 1  # + 1: float rounding at the edge
+        u = fx * cam_N3[:, 0] / zs + cx
+        v = fy * cam_N3[:, 1] / zs + cy
+        return keep & (u + radii >= 0) & (u - radii <= width - 1) & (v + radii >= 0) & (v - radii <= height - 1)
