@@ -32,8 +32,10 @@ def k2_map(tiny_scene, tmp_path_factory):
     # trainings were half the map's time): 76 s on 2 AVX2 cores instead of 116, the training images still 100 %
     # routed to their best expert, 97.5 % to their cluster (95.6 % at 1800). With the targets in rounds
     # (session 59) the map takes 58 s, the gate's two fits 13 s of it.
+    # No gate memory (--gate-knn 0): these tests check the MLP's routing and formats; the memory's own path is
+    # tested on its own map and on the bench's default one.
     mace("map", tiny_scene, "-o", out, "--experts", "2", "--iterations", "400", "--buffer", "150000", "--batch", "1280",
-         "--width", "256", "--gate-iterations", "600", "--shared-start", "0.5")
+         "--width", "256", "--gate-iterations", "600", "--shared-start", "0.5", "--gate-knn", "0")
     return out
 
 
@@ -660,11 +662,14 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
     data = json.loads(out.read_text())
     assert (data["width"], data["batch"], data["iterations"], data["experts"]) == (64, 1024, 60, 2)
     assert data["gate_iterations"] == 300
-    assert (data["gate_knn"], data["gate_vote_power"]) == (0, None)  # the default gate has no memory
+    assert (data["gate_knn"], data["gate_vote_power"]) == (5, 16.0)  # the default gate has a memory
     assert data["precision"] in ("bf16", "fp32")
     rows = {r["method"]: r for r in data["rows"]}
-    assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "ACE w/o refinement", "MACE w/o refinement",
-                         "Poker w/o refinement"}
+    assert set(rows) == {"ACE", "MACE", "Poker", "MACE + fallback", "MACE w/o gate memory", "ACE w/o refinement",
+                         "MACE w/o refinement", "Poker w/o refinement"}
+    # the map without its memory routes with the MLP alone: the same map and experts, fewer weights a query
+    assert rows["MACE w/o gate memory"]["map_mb"] == rows["MACE"]["map_mb"]
+    assert rows["MACE w/o gate memory"]["active_mb"] < rows["MACE"]["active_mb"]
     # the same maps without the keypoint refinement: the experts' poses, the same weights per query
     for name in ("ACE", "MACE", "Poker"):
         plain = rows[f"{name} w/o refinement"]
@@ -700,7 +705,8 @@ def test_localization_bench_end_to_end(tiny_scene, tmp_path):
          "--json", again)
     data2 = json.loads(again.read_text())
     rows2 = {r["method"]: r for r in data2["rows"]}
-    assert set(rows2) == {"MACE", "Poker", "MACE + fallback", "MACE w/o refinement", "Poker w/o refinement"}
+    assert set(rows2) == {"MACE", "Poker", "MACE + fallback", "MACE w/o gate memory", "MACE w/o refinement",
+                          "Poker w/o refinement"}
     assert (data2["width"], data2["iterations"], data2["experts"]) == (64, 60, 2)
     assert all(r["seed"] == 2 for r in rows2.values())  # the maps' seed, not the command line's default 0
     for name in ("MACE", "Poker"):

@@ -90,8 +90,9 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
                         f"(default {d.gate.iterations})")
     p.add_argument("--gate-knn", type=int, default=d.gate.knn, metavar="N",
                    help="MACE: the gate keeps a memory of its training samples (PCA of their embeddings) and "
-                        "multiplies its probabilities by the vote of the N nearest; 0 = no memory "
-                        f"(default {d.gate.knn})")
+                        "multiplies its probabilities by the vote of the N nearest; 0 = no memory, the MLP alone "
+                        "(about 4 MB fewer weights a query; on the 8 maps measured the memory never routed fewer "
+                        f"queries well and up to 7 of 120 more) (default {d.gate.knn})")
     p.add_argument("--gate-vote-power", type=float, default=d.gate.vote_power, metavar="P",
                    help="MACE with --gate-knn: the vote's weight against the MLP's probabilities (the vote's shares "
                         f"raised to P; 0 = the MLP alone, 1 = their product, 16 = the vote decides and the MLP breaks "

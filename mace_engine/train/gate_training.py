@@ -60,8 +60,11 @@ class GateTrainConfig:
     # of 6000 iterations, 120 queries within 25 cm / 2 deg (docs/results/gate_memory_large_6000.txt): the MLP
     # alone 81.7 %, power 1 (session 33's product) 85.0 %, 8 86.7 %, 16 87.5 % (Poker 95.8 %); at 1200
     # iterations 39.2 / 40.8 / 41.7 / 41.7 %. At 16 the vote decides and the MLP breaks its ties. Seed 1 (a
-    # good MLP): 85.8 % with and without the memory at 16; off by default (docs/results/LOG.md, "The gate's memory").
-    knn: int = 0
+    # good MLP): 85.8 % with and without the memory at 16. On by default since session 63: over the 8 maps
+    # measured with and without it (both towns, both seeds, float32 and bf16) it put +7, +2, +1, +1 and four
+    # times +0 queries of 120 within 25 cm / 2 deg, never fewer (docs/results/LOG.md, "The gate's memory by
+    # default"); it costs about 4 MB of weights run a query and a few ms.
+    knn: int = 5
     knn_dims: int = 256
     vote_power: float = 16.0
     seed: int = 0
