@@ -115,7 +115,7 @@ class Finished:
 def run_watched(cmd: list[str], ceiling: int | None, timeout: float, env: dict | None = None) -> Finished:
     """``cmd`` run to its end, or killed once it holds more than ``ceiling`` bytes (None: no ceiling, only the
     clock); past ``timeout`` seconds it is killed and ``subprocess.TimeoutExpired`` raised. Its stdout is dropped.
-    An interrupt (Ctrl+C, Blender's cancel) kills it too, so no reader is left running."""
+    An exception here (Ctrl+C included) kills it too, so no reader is left running."""
     deadline = time.monotonic() + timeout
     peak, over = 0, False
     with tempfile.TemporaryFile() as err:  # a file, not a pipe: a pipe nobody reads while polling can fill and block

@@ -32,8 +32,9 @@ class RenderOutput:
     n_visible: int
 
 
-#: Below this share of Gaussians that could be seen, ``render`` projects only those: indexing them (and scattering
-#: their gradients back) costs less than projecting the rest. A view's own splats (the head's case) are all in it.
+#: Below this share of Gaussians that could be seen, ``render`` projects only those, indexing them and scattering
+#: their gradients back. Not tuned: with half the set in view and 8 layers a pixel the cull measured 1.16-1.31x,
+#: with a quarter 1.66x (docs/results/LOG.md, "The view cull"). A view's own splats (the head's case) are all in it.
 CULL_BELOW = 0.8
 
 

@@ -36,8 +36,8 @@ def covariance_3d(quats_N4: torch.Tensor, scales_N3: torch.Tensor) -> torch.Tens
 
 
 def _camera_frame(means_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int):
-    """Camera-frame centres (N, 3), their z with the culled set to 1 (safe to divide by), in front of the near
-    plane (bool), and x/z, y/z clamped as the Jacobian takes them: like the reference, to 1.3x the image's extent
+    """Camera-frame centres (N, 3), their z with those behind the near plane set to 1 (safe to divide by), in
+    front of the near plane (bool), and x/z, y/z clamped as the Jacobian takes them: like the reference, to 1.3x the image's extent
     around the principal point, so splats far outside the image do not get huge, distorted footprints."""
     R, t = w2c_44[:3, :3], w2c_44[:3, 3]
     cam_N3 = means_N3 @ R.T + t
@@ -93,11 +93,11 @@ def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Ten
 def could_be_visible(means_N3: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor,
                      width: int, height: int) -> torch.Tensor:
     """A superset of what ``project`` marks valid, at a fraction of its cost (no gradient, no covariance): which
-    Gaussians could draw a pixel. A big scene's view sees a few of them (the default town's merged set: 4.9M), and
-    ``project`` with its backward is what costs. Bound: the 2D covariance's largest eigenvalue is at most its
-    trace, ||J R M||_F^2 + 2 LOW_PASS_PX2 <= ||J||_F^2 sum(s^2) + 2 LOW_PASS_PX2 (R and the quaternion's rotation
-    keep norms), with J the same clamped Jacobian; so this radius is never smaller than ``project``'s (the tests
-    check it)."""
+    Gaussians could draw a pixel. A big scene's view sees a part of them (the default town's merged set, 4.65M: a
+    median 24 % a view), and ``project`` with its backward is what costs. Bound: the 2D covariance's largest
+    eigenvalue is at most its trace, ||J R M||_F^2 + 2 LOW_PASS_PX2 <= ||J||_F^2 sum(s^2) + 2 LOW_PASS_PX2 (R and
+    the quaternion's rotation keep norms), with J the same clamped Jacobian; so this radius is never smaller than
+    ``project``'s (the tests check it)."""
     with torch.no_grad():
         cam_N3, zs, keep, ux, uy = _camera_frame(means_N3, w2c_44, K_33, width, height)
         fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
