@@ -63,6 +63,20 @@ def test_polishing_fits_the_merged_set_to_every_view():
     assert torch.equal(grey.sh_NK3, wall(colour=False).sh_NK3)  # the input is not changed in place
 
 
+def test_what_no_view_sees_is_left_as_it_was():
+    """The wall's ends, outside all three views (each sees 10.6 m of the 16 m wall at 10 m), get no gradient, so
+    they come back as they went in, and each step draws a part of the set (the history says how much)."""
+    views = [view_at(x, wall(colour=True)) for x in (-1.0, 0.0, 1.0)]
+    grey = wall(colour=False)
+    out, history = polish_merged(grey, views, PolishConfig(minutes=10, max_steps=12, min_opacity=0.0))
+    outside_N = grey.means_N3[:, 0].abs() > 7.2  # beyond 6.3 m plus a splat's 3-sigma reach
+    assert int(outside_N.sum()) > 100 and all(0 < h["n_drawn"] <= (~outside_N).sum() for h in history)
+    for before, after in zip((grey.means_N3, grey.scales_N3, grey.opacities_N, grey.sh_NK3),
+                             (out.means_N3, out.scales_N3, out.opacities_N, out.sh_NK3)):
+        torch.testing.assert_close(after[outside_N], before[outside_N], rtol=0, atol=1e-6)
+        assert (after[~outside_N] - before[~outside_N]).abs().amax() > 1e-3
+
+
 def test_a_budget_too_short_for_every_view_says_so(caplog):
     """Minutes that end before each view had a step (a big merged set on a slow machine) are nearly wasted:
     the polish says so, and not when its step limit, not the clock, stopped it."""

@@ -123,6 +123,7 @@ def test_splat_cli_writes_everything(tiny_splat_head):
     # then polished against the mapping views: the file is what scored, better at the input views than before
     p = m["polish"]
     assert p["minutes"] == 0.25 and p["steps"] >= 1 and p["before"]["n_gaussians"] >= m["n_gaussians"], p
+    assert 0 < p["drawn_median"] < 1, p  # the tiny town's views each see a part of it
     assert m["merged_input_view"]["psnr"] > p["before"]["merged_input_view"]["psnr"], (m, p)
     assert merged.meta["up"] == "+z", merged.meta  # so a glTF / USD export of it stands upright
     assert len(list((out / "views").glob("*.ply"))) >= 1

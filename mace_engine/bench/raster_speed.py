@@ -79,6 +79,12 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int
 PLAIN_MAX_GAUSSIANS = 1_000_000
 
 
+def _same_image(a: dict, b: dict, what: str) -> None:
+    """Two timed rows drew the same image: their losses agree to float32 rounding."""
+    if abs(a["loss"] - b["loss"]) > 1e-5 * max(1.0, abs(a["loss"])):
+        raise AssertionError(f"{what}: loss {b['loss']} vs {a['loss']}")
+
+
 def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: int = 3,
                      plain_max_gaussians: int = PLAIN_MAX_GAUSSIANS, outside=(0,)) -> dict:
     rows = []
@@ -88,8 +94,7 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
                 for f in (f for f in outside if f > 0):
                     whole = time_step(w, h, reps, t, n, outside=f, cull=False)
                     culled = time_step(w, h, reps, t, n, outside=f)
-                    if abs(whole["loss"] - culled["loss"]) > 1e-5 * max(1.0, abs(whole["loss"])):
-                        raise AssertionError(f"the view cull changes the image at {w}x{h}, {n} layers, {f} outside")
+                    _same_image(whole, culled, f"the view cull changes the image at {w}x{h}, {n} layers, {f} outside")
                     culled["speedup_vs_no_cull"] = whole["total_s"] / culled["total_s"]
                     rows += [whole, culled]
                 if 0 not in outside:
@@ -100,9 +105,7 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
                               "tile": t, "path": "plain (not run: memory)"}, fast]
                     continue
                 plain = time_step(w, h, reps, t, n, fast=False)
-                if abs(plain["loss"] - fast["loss"]) > 1e-5 * max(1.0, abs(plain["loss"])):
-                    raise AssertionError(f"fast and plain paths disagree at {w}x{h}, {n} layers, tile {t}: "
-                                         f"loss {fast['loss']} vs {plain['loss']}")
+                _same_image(plain, fast, f"fast and plain paths disagree at {w}x{h}, {n} layers, tile {t}")
                 fast["speedup_vs_plain"] = plain["total_s"] / fast["total_s"]
                 rows += [plain, fast]
     base = next((r for r in rows if (r["width"], r["height"], r["layers"], r["outside"], r["path"])

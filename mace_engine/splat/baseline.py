@@ -71,7 +71,7 @@ def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig,
             loss.backward()
             opt.step()
             history.append({"t_s": time.perf_counter() - t0, "step": len(history) + 1, "loss": loss.item(),
-                            "psnr": psnr(out.image_HW3.detach(), target)})
+                            "psnr": psnr(out.image_HW3.detach(), target), "n_drawn": out.n_visible})
             bar.update_to(min(int(history[-1]["t_s"]), int(budget)))
     g = current()
     # Adam moves the quaternions off the unit sphere (the rasterizer normalises them); splat files want unit ones

@@ -104,14 +104,16 @@ def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussia
 
 
 def polished(merged: Gaussians, views: list[SplatView], cfg: PolishConfig, scores) -> tuple[Gaussians, dict]:
-    """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, and the merged set's
-    Gaussians and ``scores(merged)`` before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
+    """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, the median share of the
+    set a step's view drew (what a step costs, as the rest is culled), and the merged set's Gaussians and ``scores(merged)``
+    before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
     if not cfg.runs:
         return merged, {**dataclasses.asdict(cfg), "steps": 0}
     before = {"n_gaussians": len(merged.opacities_N), **scores(merged)}
     out, history = polish_merged(merged, views, cfg)
+    shares = sorted(h["n_drawn"] / max(1, before["n_gaussians"]) for h in history)
     return out, {**dataclasses.asdict(cfg), "steps": len(history), "s": history[-1]["t_s"] if history else 0.0,
-                 "before": before}
+                 "drawn_median": shares[len(shares) // 2] if shares else 0.0, "before": before}
 
 
 def mapping_views(localizer: Localizer, capture: Capture, max_views: int) -> list[SplatView]:
