@@ -73,5 +73,10 @@ def _in_view(g: Gaussians, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int,
     keep_N = could_be_visible(g.means_N3, g.scales_N3, w2c_44, K_33, width, height)
     if n == 0 or int(keep_N.sum()) >= CULL_BELOW * n:
         return g
-    idx = keep_N.nonzero().squeeze(1)
-    return Gaussians(g.means_N3[idx], g.quats_N4[idx], g.scales_N3[idx], g.opacities_N[idx], g.sh_NK3[idx])
+    return select(g, keep_N.nonzero().squeeze(1))
+
+
+def select(g: Gaussians, index) -> Gaussians:
+    """The Gaussians ``index`` (a boolean mask or indices) picks, every field alike (differentiable: gradients
+    scatter back to ``g``)."""
+    return Gaussians(*(t[index] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))

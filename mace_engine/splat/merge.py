@@ -8,6 +8,7 @@ import torch
 
 from export.splats import SplatSet
 from mace_engine.render import Gaussians
+from mace_engine.render.gaussians import select
 
 MERGED_FILE = "merged.ply"  # a merged set's file: in `mace splat`'s folder, and beside a run's photo splats
 
@@ -33,11 +34,6 @@ def voxel_size_m(views, voxel_px: float) -> float:
     (median over the views of each view's median depth; the focal of the first view, in pixels)."""
     median_depth = float(torch.median(torch.stack([v.depth_HW.median() for v in views])))
     return voxel_px * median_depth / float(views[0].K_33[0, 0])
-
-
-def select(g: Gaussians, index) -> Gaussians:
-    """The Gaussians ``index`` (a boolean mask or indices) picks, every field alike."""
-    return Gaussians(*(t[index] for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)))
 
 
 def merge_views(parts: list[Gaussians], voxel_m: float, min_opacity: float = 0.05) -> Gaussians:

@@ -105,8 +105,8 @@ def fusion_counts(cfg: FusionConfig, parts: list[Gaussians], fused: list[Gaussia
 
 def polished(merged: Gaussians, views: list[SplatView], cfg: PolishConfig, scores) -> tuple[Gaussians, dict]:
     """``polish_merged`` and metrics.json's record of it: its settings, steps, seconds, the median share of the
-    set a step's view drew (what a step costs, as the rest is culled), and the merged set's Gaussians and ``scores(merged)``
-    before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
+    set a step's view drew (``drawn_median``: what a step costs), and the merged set's Gaussians and
+    ``scores(merged)`` before it (metrics.json's ``n_gaussians`` and ``merged_*`` are after)."""
     if not cfg.runs:
         return merged, {**dataclasses.asdict(cfg), "steps": 0}
     before = {"n_gaussians": len(merged.opacities_N), **scores(merged)}
