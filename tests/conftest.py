@@ -18,6 +18,18 @@ def shared_path(*parts: str) -> Path:
 
 
 @pytest.fixture(scope="session")
+def native_built() -> None:
+    """The compiled compositor (``render.native``), built here once a session. Without a C++ compiler a user's
+    clone skips what needs it (the rest renders in torch); CI has one, so there it must build."""
+    from mace_engine.render import native
+
+    if not native.available():
+        if os.environ.get("CI"):
+            pytest.fail(f"the compiled compositor did not build on CI: {native.why_not()}")
+        pytest.skip(f"the compiled compositor is not built here ({native.why_not()}); torch composites instead")
+
+
+@pytest.fixture(scope="session")
 def tiny_scene(tmp_path_factory) -> Path:
     """The synthetic `tiny` scene, rendered once per session (or reused from MACE_CACHE)."""
     from mace_engine.synth.generate import SynthConfig, default_out, generate

@@ -241,9 +241,9 @@ def test_a_culled_render_draws_what_the_whole_set_draws():
     assert (ga[0].abs().sum(-1) > 0).float().mean() < 0.5  # the culled ones' gradients are there, and zero
 
 
-def test_bench_raster_times_both_paths(tmp_path):
-    """``mace bench raster`` on a small case: plain and fast rows side by side (it checks they draw the same
-    image); a malformed list is refused, naming the option."""
+def test_bench_raster_times_every_path(tmp_path, native_built):
+    """``mace bench raster`` on a small case: plain, fast and compiled rows side by side (it checks they draw
+    the same image); a malformed list is refused, naming the option."""
     import json
 
     from mace_engine.cli.main import build_parser
@@ -255,16 +255,64 @@ def test_bench_raster_times_both_paths(tmp_path):
                               "--json", str(out), "--markdown", str(tmp_path / "raster.md")])
     assert args.func(args) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert [(r["layers"], r["path"]) for r in rows] == [(1, "plain"), (1, "fast"), (4, "plain"), (4, "fast")]
-    assert rows[3]["gaussians"] == 4 * 40 * 32 and all(rows[i]["speedup_vs_plain"] > 0 for i in (1, 3))
-    assert "speedup_vs_plain" in (tmp_path / "raster.md").read_text()
+    assert [(r["layers"], r["path"]) for r in rows] == [(1, "plain"), (1, "fast"), (1, "compiled"),
+                                                       (4, "plain"), (4, "fast"), (4, "compiled")]
+    assert rows[4]["gaussians"] == 4 * 40 * 32 and all(rows[i]["speedup_vs_plain"] > 0 for i in (1, 2, 4, 5))
+    assert rows[5]["speedup_vs_fast"] > 0
+    assert "speedup_vs_fast" in (tmp_path / "raster.md").read_text()
     args = parser.parse_args(["bench", "raster", "--resolutions", "40x32", "--layers", "4", "--reps", "1",
                               "--outside", "3", "--json", str(out)])
     assert args.func(args) == 0
     rows = json.loads(out.read_text())["rows"]
-    assert [(r["outside"], r["path"]) for r in rows] == [(3, "fast, no cull"), (3, "fast")]
+    assert [(r["outside"], r["path"]) for r in rows] == [(3, "compiled, no cull"), (3, "compiled")]
     assert rows[1]["gaussians"] == 4 * 4 * 40 * 32 and rows[1]["speedup_vs_no_cull"] > 0
     for bad in (["--resolutions", "320"], ["--layers", "1,zero"], ["--tiles", "0"], ["--outside", "-1"]):
         args = parser.parse_args(["bench", "raster", *bad])
         with pytest.raises(MaceError, match=bad[0]):
             args.func(args)
+
+
+@pytest.mark.parametrize("opaque", [False, True])
+def test_compiled_compositor_matches_torch(opaque, native_built):
+    """The C++ compositor (``render.native``) against the torch one on the same float32 scene: image, alpha,
+    depth and every parameter's gradient. ``opaque``: alphas hit the 0.99 cap and pixels stop at T_MIN."""
+    g = scene(n=600, seed=4, dtype=torch.float32)
+    if opaque:
+        g.opacities_N = 0.95 + 0.05 * torch.rand(len(g.opacities_N), generator=torch.Generator().manual_seed(5))
+    params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
+    for p in params:
+        p.requires_grad_(True)
+    c2w, K, W, H = camera(W=70, H=52, dtype=torch.float32)  # tiles cut by both image edges
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3))
+    outs = []
+    for compiled in (True, False):
+        o = render(g, c2w.float(), K, W, H, background_3=bg, compiled=compiled)
+        loss = (o.image_HW3 * weights).sum() + o.alpha_HW.sum() + 0.1 * o.depth_HW.sum()
+        outs.append((o, torch.autograd.grad(loss, params)))
+    (a, ga), (b, gb) = outs
+    assert (a.alpha_HW > 0.5).float().mean() > 0.3
+    if opaque:
+        assert (a.alpha_HW > 1 - 10 * T_MIN).any()  # some pixels ran out of transmittance
+    for x, y in ((a.image_HW3, b.image_HW3), (a.alpha_HW, b.alpha_HW), (a.depth_HW, b.depth_HW)):
+        torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5)
+    for x, y in zip(ga, gb):
+        assert float(y.abs().sum()) > 0
+        torch.testing.assert_close(x, y, atol=1e-4 * float(y.abs().max()), rtol=1e-3)
+
+
+def test_compiled_compositor_can_be_turned_off(tmp_path):
+    """``MACE_NATIVE=0``: nothing is built, the reason is said, and float32 renders composite in torch."""
+    import subprocess
+    import sys
+
+    code = ("import torch; from mace_engine.render import native, Gaussians, render\n"
+            "g = Gaussians(torch.tensor([[0.0, 0.0, 4.0]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.05),\n"
+            "              torch.tensor([0.9]), torch.zeros(1, 1, 3))\n"
+            "K = torch.tensor([[30.0, 0, 10.0], [0, 30.0, 7.0], [0, 0, 1]])\n"
+            "o = render(g, torch.eye(4), K, 21, 15)\n"
+            "print(native.available(), native.why_not(), round(float(o.alpha_HW.max()), 3))\n")
+    env = {**__import__("os").environ, "MACE_NATIVE": "0"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["False", "MACE_NATIVE=0", "0.9"]

@@ -1,6 +1,7 @@
 """``mace bench raster``: forward + backward time of the CPU rasterizer, float32, in one run: the fast
 path (ellipse binning, pruning, hand-written backward) against the plain one (3-sigma squares, every
-pair composited, autograd's backward), which draws the same image.
+pair composited, autograd's backward), which draws the same image, and the fast path's compiled compositor
+(``render.native``, what renders wherever it is built) against its torch one.
 
 The scenes: every pixel back-projected onto a slanted wall 4..8 m away, each Gaussian about a pixel and a
 half wide (the head's footprint), random colours; the loss is an L1 to a random image.
@@ -17,7 +18,8 @@ import time
 
 import torch
 
-from mace_engine.render import Gaussians, render
+from mace_engine.render.rasterize import NATIVE_TILE
+from mace_engine.render import Gaussians, native, render
 
 RESOLUTIONS = ((160, 120), (320, 240), (640, 480))
 LAYERS = (1, 8)
@@ -47,7 +49,7 @@ def wall_scene(width: int, height: int, seed: int = 0, layers: int = 1, outside:
 
 
 def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int = 1, fast: bool = True,
-              outside: int = 0, cull: bool = True) -> dict:
+              outside: int = 0, cull: bool = True, compiled: bool | None = None) -> dict:
     g, K, target = wall_scene(width, height, layers=layers, outside=outside)
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
@@ -56,7 +58,7 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int
 
     def step():
         t0 = time.perf_counter()
-        out = render(g, c2w, K, width, height, tile=tile, fast=fast, cull=cull)
+        out = render(g, c2w, K, width, height, tile=tile, fast=fast, cull=cull, compiled=compiled)
         loss = (out.image_HW3 - target).abs().mean()
         t1 = time.perf_counter()
         loss.backward()
@@ -67,7 +69,10 @@ def time_step(width: int, height: int, reps: int = 3, tile: int = 4, layers: int
 
     step()  # warm-up
     fw, bw, loss = zip(*[step() for _ in range(reps)])
-    path = ("fast" if cull else "fast, no cull") if fast else "plain"
+    if compiled is None:
+        compiled = fast and native.available()
+    path = ("compiled" if compiled else "fast") + ("" if cull else ", no cull") if fast else "plain"
+    tile = NATIVE_TILE if compiled else tile
     return {"width": width, "height": height, "layers": layers, "outside": outside, "gaussians": len(g.opacities_N),
             "tile": tile, "path": path, "forward_s": min(fw), "backward_s": min(bw),
             "total_s": min(a + b for a, b in zip(fw, bw)), "loss": loss[0]}
@@ -85,6 +90,18 @@ def _same_image(a: dict, b: dict, what: str) -> None:
         raise AssertionError(f"{what}: loss {b['loss']} vs {a['loss']}")
 
 
+def _compiled_row(w: int, h: int, reps: int, layers: int, fast: dict) -> dict:
+    """The compiled compositor's row beside the torch one's ``fast`` (the same image, checked), or a row saying
+    why it did not run."""
+    if not native.available():
+        return {"width": w, "height": h, "layers": layers, "outside": 0, "gaussians": fast["gaussians"],
+                "tile": NATIVE_TILE, "path": f"compiled (not built: {native.why_not()})"}
+    row = time_step(w, h, reps, layers=layers, compiled=True)
+    _same_image(fast, row, f"the compiled and torch compositors disagree at {w}x{h}, {layers} layers")
+    row["speedup_vs_fast"] = fast["total_s"] / row["total_s"]
+    return row
+
+
 def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: int = 3,
                      plain_max_gaussians: int = PLAIN_MAX_GAUSSIANS, outside=(0,)) -> dict:
     rows = []
@@ -99,23 +116,29 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
                     rows += [whole, culled]
                 if 0 not in outside:
                     continue
-                fast = time_step(w, h, reps, t, n, fast=True)
+                fast = time_step(w, h, reps, t, n, fast=True, compiled=False)
+                compiled = _compiled_row(w, h, reps, n, fast)
                 if fast["gaussians"] > plain_max_gaussians:
                     rows += [{"width": w, "height": h, "layers": n, "outside": 0, "gaussians": fast["gaussians"],
-                              "tile": t, "path": "plain (not run: memory)"}, fast]
+                              "tile": t, "path": "plain (not run: memory)"}, fast, compiled]
                     continue
                 plain = time_step(w, h, reps, t, n, fast=False)
                 _same_image(plain, fast, f"fast and plain paths disagree at {w}x{h}, {n} layers, tile {t}")
-                fast["speedup_vs_plain"] = plain["total_s"] / fast["total_s"]
-                rows += [plain, fast]
+                for r in (fast, compiled):
+                    if "total_s" in r:
+                        r["speedup_vs_plain"] = plain["total_s"] / r["total_s"]
+                rows += [plain, fast, compiled]
     base = next((r for r in rows if (r["width"], r["height"], r["layers"], r["outside"], r["path"])
                  == (320, 240, 1, 0, "fast") and r["tile"] == 4), rows[0])
     for r in rows:
         if "total_s" in r:
             r["vs_320x240_1_layer_fast"] = r["total_s"] / base["total_s"]
     return {"rows": rows, "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor(),
-            "notes": [f"forward + backward of an L1 loss, best of {reps}; both paths in this one run draw the same "
+            "notes": [f"forward + backward of an L1 loss, best of {reps}; the paths in this one run draw the same "
                       "image (the loss is checked); target for 320x240, 1 layer: <= 1.0 s",
+                      "compiled: the fast path with its C++ compositor (render/native_composite.cpp, "
+                      f"{NATIVE_TILE} px tiles), what renders wherever it is built; fast: the same path "
+                      "compositing in torch",
                       f"the plain path is not run above {plain_max_gaussians:,} Gaussians (its autograd "
                       "intermediates outgrow memory)",
                       "outside F: the scene plus F copies of it beside the view; the fast path with and without "
@@ -123,4 +146,4 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
 
 
 COLUMNS = ["width", "height", "layers", "outside", "gaussians", "tile", "path", "forward_s", "backward_s", "total_s",
-           "speedup_vs_plain", "speedup_vs_no_cull", "vs_320x240_1_layer_fast"]
+           "speedup_vs_plain", "speedup_vs_fast", "speedup_vs_no_cull", "vs_320x240_1_layer_fast"]

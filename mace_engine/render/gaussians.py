@@ -40,12 +40,13 @@ CULL_BELOW = 0.8
 
 def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
            background_3: torch.Tensor | None = None, tile: int = 4, dense: bool = False,
-           fast: bool = True, cull: bool = True) -> RenderOutput:
+           fast: bool = True, cull: bool = True, compiled: bool | None = None) -> RenderOutput:
     """Render with camera-to-world ``c2w_44`` (OpenCV axes) and ``K_33`` (OpenCV pixels) at width x height.
     ``dense=True`` uses the reference rasterizer over every Gaussian (tests); ``fast=False`` the tiled path
     without its pruning, its hand-written backward and the view's cull (benchmarks). ``cull`` (fast path
     only): first drop the Gaussians that cannot reach the image (``could_be_visible``), which draws the same
-    image with the same gradients, for less where a view sees a small part of the set."""
+    image with the same gradients, for less where a view sees a small part of the set. ``compiled``: the fast
+    path's compositor, C++ (True) or torch (False); None: C++ where it is built and the Gaussians are float32."""
     dtype = g.means_N3.dtype
     c2w = c2w_44.to(dtype)
     R, t = c2w[:3, :3], c2w[:3, 3]
@@ -60,7 +61,7 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
         out, alpha = rasterize_dense(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.valid_N, height, width)
     else:
         out, alpha = rasterize(p.means2d_N2, p.conics_N3, g.opacities_N, feats, p.depths_N, p.radii_N, p.valid_N,
-                               height, width, tile=tile, fast=fast)
+                               height, width, tile=tile, fast=fast, compiled=compiled)
     image = out[..., :3]
     if background_3 is not None:
         image = image + (1 - alpha)[..., None] * background_3.to(dtype)

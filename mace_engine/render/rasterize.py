@@ -6,13 +6,16 @@ Before a differentiable pass over long lists (many Gaussians behind each pixel, 
 no-gradient pass drops the (tile, splat) pairs that draw nothing at any of the tile's pixels (behind opaque
 splats, or missing every pixel centre): exact, since such a pair composites as a factor of 1 and has zero
 gradient. The compositor's backward is hand-written (``composite.fused_composite``) and keeps no per-pair
-intermediates between the passes. ``fast=False`` is the plain path, for benchmarks: 3-sigma squares, every
-pair, autograd through ``composite.composite``.
+intermediates between the passes. Where the compiled compositor is built (``native``, float32), it composites
+instead: one pixel at a time along its tile's list, stopping where the pixel is opaque, so neither padding nor
+the pruning pass is needed. ``fast=False`` is the plain path, for benchmarks: 3-sigma squares, every pair,
+autograd through ``composite.composite``.
 """
 from __future__ import annotations
 
 import torch
 
+from mace_engine.render import native
 from mace_engine.render.composite import ALPHA_MIN, composite, fused_composite, splat_alphas
 from mace_engine.render.projection import CUTOFF_SIGMA
 
@@ -21,6 +24,11 @@ from mace_engine.render.projection import CUTOFF_SIGMA
 #: One Gaussian per pixel, the head's output, gives 66 at 4-px tiles and nothing to prune (the pass cost 0.15
 #: of 0.5 s at 320x240); the fox's fused merged set gives 356, of which 61 % draw nothing.
 PRUNE_MIN_LIST = 128
+
+#: The compiled compositor's tile (px). Smaller tiles mean shorter lists per pixel but more (tile, splat) pairs to
+#: bin: at 320x240, 4 / 8 / 16 px took 0.11 / 0.10 / 0.16 s a step with one Gaussian per pixel and 0.57 / 0.36 /
+#: 0.37 s with 8 layers (binning + forward + backward; docs/results/LOG.md, "A compiled compositor").
+NATIVE_TILE = 8
 
 
 def pixel_grid(height: int, width: int, dtype=torch.float32) -> torch.Tensor:
@@ -133,12 +141,24 @@ def contributing(tile_id_E, splat_E, tiles_pix, means2d_N2, conics_N3, opacities
 
 def rasterize(means2d_N2, conics_N3, opacities_N, colors_NC, depths_N, radii_N, valid_N, height: int, width: int,
               background_C: torch.Tensor | None = None, tile: int = 4, chunk_entries: int = 8_000_000,
-              fast: bool = True):
+              fast: bool = True, compiled: bool | None = None):
     """Image (H, W, C) and alpha (H, W) = 1 - final transmittance; differentiable in means2d, conics,
     opacities and colours. ``fast=False``: the plain path (3-sigma squares, no pruning, autograd's
-    backward), the same values; kept so ``mace bench raster`` measures what the fast path buys."""
-    C = colors_NC.shape[1]
+    backward), the same values; kept so ``mace bench raster`` measures what the fast path buys. ``compiled``
+    (fast path only): composite with ``native`` in ``NATIVE_TILE`` px tiles (then ``tile`` is not used); None:
+    wherever it is built and the inputs are float32 (float64 composites in torch: the tests' gradchecks)."""
     dtype = means2d_N2.dtype
+    if compiled is None:
+        compiled = fast and dtype == torch.float32 and native.available()
+    if compiled:
+        offsets, splat = native.native_bin(means2d_N2, conics_N3, opacities_N, depths_N, valid_N, width, height,
+                                           NATIVE_TILE)
+        img, T = native.native_composite(means2d_N2, conics_N3, opacities_N, colors_NC, offsets, splat, width,
+                                         height, NATIVE_TILE)
+        if background_C is not None:
+            img = img + T[..., None] * background_C
+        return img, 1.0 - T
+    C = colors_NC.shape[1]
     tw, th = (width + tile - 1) // tile, (height + tile - 1) // tile
     tiles_pix = tile_pixels(height, width, tile, dtype)
     if fast:
