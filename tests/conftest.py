@@ -19,14 +19,14 @@ def shared_path(*parts: str) -> Path:
 
 @pytest.fixture(scope="session")
 def native_built() -> None:
-    """The compiled compositor (``render.native``), built here once a session. Without a C++ compiler a user's
+    """The compiled renderer (``render.native``), built here once a session. Without a C++ compiler a user's
     clone skips what needs it (the rest renders in torch); CI has one, so there it must build."""
     from mace_engine.render import native
 
     if not native.available():
         if os.environ.get("CI"):
-            pytest.fail(f"the compiled compositor did not build on CI: {native.why_not()}")
-        pytest.skip(f"the compiled compositor is not built here ({native.why_not()}); torch composites instead")
+            pytest.fail(f"the compiled renderer did not build on CI: {native.why_not()}")
+        pytest.skip(f"the compiled renderer is not built here ({native.why_not()}); torch renders instead")
 
 
 @pytest.fixture(scope="session")

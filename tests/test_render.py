@@ -272,36 +272,84 @@ def test_bench_raster_times_every_path(tmp_path, native_built):
             args.func(args)
 
 
-@pytest.mark.parametrize("opaque", [False, True])
-def test_compiled_compositor_matches_torch(opaque, native_built):
-    """The C++ compositor (``render.native``) against the torch one on the same float32 scene: image, alpha,
-    depth and every parameter's gradient. ``opaque``: alphas hit the 0.99 cap and pixels stop at T_MIN."""
-    g = scene(n=600, seed=4, dtype=torch.float32)
+@pytest.mark.parametrize("dtype,opaque", [(torch.float64, False), (torch.float64, True), (torch.float32, True)])
+def test_compiled_renderer_matches_torch(dtype, opaque, native_built):
+    """The C++ projection, binning and compositing (``render.native``) against the torch code on the same scene:
+    image, alpha, depth and every parameter's gradient, to float64 rounding (and float32's, which is what
+    renders). ``opaque``: alphas hit the 0.99 cap and pixels stop at T_MIN."""
+    g = scene(n=600, seed=4, dtype=dtype)
     if opaque:
-        g.opacities_N = 0.95 + 0.05 * torch.rand(len(g.opacities_N), generator=torch.Generator().manual_seed(5))
+        g.opacities_N = 0.95 + 0.05 * torch.rand(len(g.opacities_N), generator=torch.Generator().manual_seed(5),
+                                                 dtype=dtype)
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
         p.requires_grad_(True)
-    c2w, K, W, H = camera(W=70, H=52, dtype=torch.float32)  # tiles cut by both image edges
-    bg = torch.tensor([0.2, 0.3, 0.4])
-    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3))
+    c2w, K, W, H = camera(W=70, H=52, dtype=dtype)  # tiles cut by both image edges
+    bg = torch.tensor([0.2, 0.3, 0.4], dtype=dtype)
+    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3), dtype=dtype)
     outs = []
     for compiled in (True, False):
-        o = render(g, c2w.float(), K, W, H, background_3=bg, compiled=compiled)
+        o = render(g, c2w, K, W, H, background_3=bg, compiled=compiled)
         loss = (o.image_HW3 * weights).sum() + o.alpha_HW.sum() + 0.1 * o.depth_HW.sum()
         outs.append((o, torch.autograd.grad(loss, params)))
     (a, ga), (b, gb) = outs
     assert (a.alpha_HW > 0.5).float().mean() > 0.3
     if opaque:
         assert (a.alpha_HW > 1 - 10 * T_MIN).any()  # some pixels ran out of transmittance
+    tol = (1e-12, 1e-10) if dtype == torch.float64 else (2e-5, 1e-4)
     for x, y in ((a.image_HW3, b.image_HW3), (a.alpha_HW, b.alpha_HW), (a.depth_HW, b.depth_HW)):
-        torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5)
+        torch.testing.assert_close(x, y, atol=tol[0], rtol=0)
     for x, y in zip(ga, gb):
         assert float(y.abs().sum()) > 0
-        torch.testing.assert_close(x, y, atol=1e-4 * float(y.abs().max()), rtol=1e-3)
+        torch.testing.assert_close(x, y, atol=tol[1] * float(y.abs().max()), rtol=tol[1])
 
 
-def test_compiled_compositor_can_be_turned_off(tmp_path):
+def test_compiled_projection_matches_torch(native_built):
+    """``project(compiled=True)`` against the torch code in float64 with Gaussians all around a rotated camera:
+    behind it, at the near plane, far outside the image (the Jacobian's clamp), degenerate ones."""
+    c2w, K, W, H = camera()
+    c2w[:3, :3] = torch.linalg.matrix_exp(torch.tensor([[0, 0.1, -0.2], [-0.1, 0, 0.05], [0.2, -0.05, 0]],
+                                                       dtype=torch.float64))
+    w2c = torch.linalg.inv(c2w)
+    g = wide_scene(seed=2)
+    g.scales_N3[:5, 0] = 0.0  # flat Gaussians: still a valid 2D covariance, thanks to the low-pass
+    params = [g.means_N3, g.quats_N4 * 3.0, g.scales_N3]  # quaternions not unit
+    for p in params:
+        p.requires_grad_(True)
+    gen = torch.Generator().manual_seed(8)
+    outs = []
+    for compiled in (True, False):
+        p = project(*params, w2c, K, W, H, compiled=compiled)
+        out = (p.means2d_N2, p.depths_N, p.conics_N3)
+        loss = sum((x * torch.randn(x.shape, generator=gen.manual_seed(i), dtype=x.dtype)).sum()
+                   for i, x in enumerate(out))
+        outs.append((p, torch.autograd.grad(loss, params)))
+    (a, ga), (b, gb) = outs
+    assert torch.equal(a.valid_N, b.valid_N) and torch.equal(a.radii_N, b.radii_N)
+    assert 50 < int(a.valid_N.sum()) < len(a.valid_N) // 2
+    for x, y in ((a.means2d_N2, b.means2d_N2), (a.depths_N, b.depths_N), (a.conics_N3, b.conics_N3)):
+        torch.testing.assert_close(x, y, atol=1e-12, rtol=1e-12)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, atol=1e-12 * float(y.abs().max()), rtol=1e-10)
+
+
+def test_gradcheck_compiled_float64(native_built):
+    """The C++ backward passes (projection and compositing) against finite differences."""
+    g = scene(n=6, seed=1, degree=0)
+    c2w, K, W, H = camera(W=12, H=10)
+    g.means_N3 = g.means_N3 * torch.tensor([0.15, 0.15, 1.0], dtype=torch.float64)  # all on screen
+    g.scales_N3 = g.scales_N3 + 0.1
+    g.opacities_N = g.opacities_N.clamp(0.2, 0.8)
+
+    def f(means, quats, scales, opac, sh):
+        o = render(Gaussians(means, quats, scales, opac, sh), c2w, K, W, H, compiled=True)
+        return o.image_HW3, o.alpha_HW, o.depth_HW
+
+    inputs = [t.clone().requires_grad_(True) for t in (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_compiled_renderer_can_be_turned_off():
     """``MACE_NATIVE=0``: nothing is built, the reason is said, and float32 renders composite in torch."""
     import subprocess
     import sys

@@ -1,7 +1,7 @@
 """``mace bench raster``: forward + backward time of the CPU rasterizer, float32, in one run: the fast
 path (ellipse binning, pruning, hand-written backward) against the plain one (3-sigma squares, every
-pair composited, autograd's backward), which draws the same image, and the fast path's compiled compositor
-(``render.native``, what renders wherever it is built) against its torch one.
+pair composited, autograd's backward), which draws the same image, and the fast path compiled (projection,
+binning and compositing in C++, ``render.native``: what renders wherever it is built) against it in torch.
 
 The scenes: every pixel back-projected onto a slanted wall 4..8 m away, each Gaussian about a pixel and a
 half wide (the head's footprint), random colours; the loss is an L1 to a random image.
@@ -91,13 +91,13 @@ def _same_image(a: dict, b: dict, what: str) -> None:
 
 
 def _compiled_row(w: int, h: int, reps: int, layers: int, fast: dict) -> dict:
-    """The compiled compositor's row beside the torch one's ``fast`` (the same image, checked), or a row saying
-    why it did not run."""
+    """The compiled path's row beside the torch one's ``fast`` (the same image, checked), or a row saying why it
+    did not run."""
     if not native.available():
         return {"width": w, "height": h, "layers": layers, "outside": 0, "gaussians": fast["gaussians"],
                 "tile": NATIVE_TILE, "path": f"compiled (not built: {native.why_not()})"}
     row = time_step(w, h, reps, layers=layers, compiled=True)
-    _same_image(fast, row, f"the compiled and torch compositors disagree at {w}x{h}, {layers} layers")
+    _same_image(fast, row, f"the compiled and torch paths disagree at {w}x{h}, {layers} layers")
     row["speedup_vs_fast"] = fast["total_s"] / row["total_s"]
     return row
 
@@ -136,9 +136,9 @@ def run_raster_bench(resolutions=RESOLUTIONS, tiles=(4,), layers=LAYERS, reps: i
     return {"rows": rows, "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor(),
             "notes": [f"forward + backward of an L1 loss, best of {reps}; the paths in this one run draw the same "
                       "image (the loss is checked); target for 320x240, 1 layer: <= 1.0 s",
-                      "compiled: the fast path with its C++ compositor (render/native_composite.cpp, "
-                      f"{NATIVE_TILE} px tiles), what renders wherever it is built; fast: the same path "
-                      "compositing in torch",
+                      "compiled: the fast path in C++ (render/native_*.cpp: projection, binning and "
+                      f"compositing in {NATIVE_TILE} px tiles), what renders wherever it is built; fast: the "
+                      "same path in torch",
                       f"the plain path is not run above {plain_max_gaussians:,} Gaussians (its autograd "
                       "intermediates outgrow memory)",
                       "outside F: the scene plus F copies of it beside the view; the fast path with and without "

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from mace_engine.render import native
 from mace_engine.render.projection import could_be_visible, project
 from mace_engine.render.rasterize import rasterize
 from mace_engine.render.reference import rasterize_dense
@@ -46,15 +47,18 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
     without its pruning, its hand-written backward and the view's cull (benchmarks). ``cull`` (fast path
     only): first drop the Gaussians that cannot reach the image (``could_be_visible``), which draws the same
     image with the same gradients, for less where a view sees a small part of the set. ``compiled``: the fast
-    path's compositor, C++ (True) or torch (False); None: C++ where it is built and the Gaussians are float32."""
+    path's projection and compositing in C++ (True, ``native``) or torch (False); None: C++ where it is built
+    and the Gaussians are float32 (float64 renders in torch: the tests' gradchecks)."""
     dtype = g.means_N3.dtype
+    if compiled is None:
+        compiled = fast and not dense and dtype == torch.float32 and native.available()
     c2w = c2w_44.to(dtype)
     R, t = c2w[:3, :3], c2w[:3, 3]
     w2c = torch.eye(4, dtype=dtype)
     w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
     if cull and fast and not dense:
         g = _in_view(g, w2c, K_33.to(dtype), width, height)
-    p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_33.to(dtype), width, height)
+    p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_33.to(dtype), width, height, compiled=compiled)
     colors = eval_sh(g.sh_NK3, g.means_N3 - t)
     feats = torch.cat([colors, p.depths_N[:, None]], dim=1)  # depth rides along as a 4th channel
     if dense:

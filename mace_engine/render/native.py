@@ -1,5 +1,7 @@
-"""The compiled compositor (``native_composite.cpp``): the fast path's tile compositing, one pixel at a time
-along its tile's list with an early stop, instead of padded (tiles, pixels, splats) tensors.
+"""The compiled renderer: the fast path's projection (``native_project.cpp``), tile binning and compositing
+(``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's list with an early stop, at a
+time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
+(``projection.project``, ``rasterize``) is the reference the tests hold it to.
 
 Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja; the build is cached by torch,
 in ``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, ``available()`` is
@@ -16,7 +18,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("native_composite.cpp")
+_SOURCES = [Path(__file__).with_name(f"native_{part}.cpp") for part in ("bindings", "composite", "project")]
 _module = None
 _failed: str | None = None
 
@@ -30,16 +32,16 @@ def _load():
         return None
     try:
         from torch.utils.cpp_extension import load
-        _module = load(name="mace_native_composite", sources=[str(_SOURCE)],
+        _module = load(name="mace_native_render", sources=[str(p) for p in _SOURCES],
                        extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=False)
     except Exception as exc:  # no compiler, no ninja, a failed build: the torch path still draws
         _failed = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
-        log.warning("the compiled compositor could not be built (%s); compositing in torch, slower", _failed)
+        log.warning("the compiled renderer could not be built (%s); rendering in torch, slower", _failed)
     return _module
 
 
 def available() -> bool:
-    """Whether the compiled compositor is built (building it on the first call)."""
+    """Whether the compiled renderer is built (building it on the first call)."""
     return _load() is not None
 
 
@@ -51,7 +53,7 @@ def why_not() -> str | None:
 class _NativeComposite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, opac, colors, offsets, ids, width, height, tile):
-        args = [t.detach().float().contiguous() for t in (means2d, conics, opac, colors)]
+        args = [t.detach().contiguous() for t in (means2d, conics, opac, colors)]
         image, T, last = _module.composite_forward(*args, offsets, ids, width, height, tile)
         ctx.save_for_backward(*args, offsets, ids, T, last)
         ctx.shape = (width, height, tile)
@@ -64,7 +66,7 @@ class _NativeComposite(torch.autograd.Function):
         g_image = torch.zeros_like(T)[..., None].expand(*T.shape, colors.shape[1]) if g_image is None else g_image
         g_T = torch.zeros_like(T) if g_T is None else g_T
         per_entry = _module.composite_backward(means2d, conics, opac, colors, offsets, ids, width, height, tile, T,
-                                               last, g_image.float().contiguous(), g_T.float().contiguous())
+                                               last, g_image.contiguous(), g_T.contiguous())
         grads = torch.zeros(len(opac), per_entry.shape[1], dtype=per_entry.dtype).index_add_(0, ids, per_entry)
         return grads[:, 0:2], grads[:, 2:5], grads[:, 5], grads[:, 6:], None, None, None, None, None
 
@@ -84,7 +86,37 @@ def native_composite(means2d_N2: torch.Tensor, conics_N3: torch.Tensor, opacitie
                      colors_NC: torch.Tensor, offsets_T: torch.Tensor, splat_E: torch.Tensor, width: int,
                      height: int, tile: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Colour (H, W, C) and final transmittance (H, W) of the entries ``native_bin`` gives (tile offsets and
-    splat ids), float32, differentiable in the means, conics, opacities and colours. Call only where
+    splat ids), float32 or float64 (one dtype), differentiable in the means, conics, opacities and colours. Call only where
     ``available()``."""
     return _NativeComposite.apply(means2d_N2, conics_N3, opacities_N, colors_NC, offsets_T, splat_E, width, height,
                                   tile)
+
+
+class _NativeProject(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, w2c, K, width, height, constants):
+        args = [t.detach().contiguous() for t in (means, quats, scales)]
+        means2d, depths, conics, radii, valid = _module.project_forward(*args, w2c.detach(), K.detach(), width,
+                                                                        height, *constants)
+        ctx.save_for_backward(*args, w2c.detach(), K.detach())
+        ctx.shape = (width, height, constants)
+        ctx.mark_non_differentiable(radii, valid)
+        return means2d, depths, conics, radii, valid
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_depths, g_conics, _g_radii, _g_valid):
+        means, quats, scales, w2c, K = ctx.saved_tensors
+        width, height, constants = ctx.shape
+        grads = [torch.zeros(shape, dtype=means.dtype) if g is None else g.contiguous()
+                 for g, shape in ((g_means2d, (len(means), 2)), (g_depths, (len(means),)), (g_conics, (len(means), 3)))]
+        g_means, g_quats, g_scales = _module.project_backward(means, quats, scales, w2c, K, width, height, *constants,
+                                                              *grads)
+        return g_means, g_quats, g_scales, None, None, None, None, None
+
+
+def native_project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor,
+                   K_33: torch.Tensor, width: int, height: int, constants: tuple[float, float, float]):
+    """``projection.project``'s outputs (means2d, depths, conics, radii, valid) from C++, float32 or float64,
+    differentiable in the means, quaternions and scales (not the camera). ``constants``: the near plane, the
+    low-pass (px^2) and the cut-off (sigmas), from ``projection``. Call only where ``available()``."""
+    return _NativeProject.apply(means_N3, quats_N4, scales_N3, w2c_44, K_33, width, height, constants)

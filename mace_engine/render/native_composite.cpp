@@ -1,10 +1,12 @@
-// Tile compositing in C++: the same maths as composite.py (splat_alphas + _blend, and _FusedComposite's
-// backward), one pixel at a time along its tile's depth-sorted list, tiles in parallel. Built on first use by
-// native.py (torch.utils.cpp_extension); where it cannot be built the torch path draws instead.
+// Tile binning and compositing in C++: the same maths as rasterize.bin_tiles (its ellipse test) and
+// composite.py (splat_alphas + _blend, and _FusedComposite's backward), one pixel at a time along its tile's
+// depth-sorted list, tiles in parallel. Built on first use by native.py (torch.utils.cpp_extension); where it
+// cannot be built the torch path draws instead.
 //
-// Inputs (float32, contiguous): means2d (N, 2) pixels (OpenCV: the top-left pixel's centre is (0, 0)), conics
-// (N, 3) the inverse 2D covariance (a, b, c), opacities (N), colours (N, C); the (tile, splat) entries sorted by
-// tile then depth, as tile offsets (T + 1) into splat ids (E). Thresholds as composite.py: alpha < 1/255 or a
+// Inputs (contiguous; compositing in float32 or float64, binning in float32): means2d (N, 2) pixels (OpenCV:
+// the top-left pixel's centre is (0, 0)), conics (N, 3) the inverse 2D covariance (a, b, c), opacities (N),
+// colours (N, C); the (tile, splat) entries sorted by tile then depth, as tile offsets (T + 1) into splat ids
+// (E). Thresholds as composite.py: alpha < 1/255 or a
 // Mahalanobis^2 beyond 9 draws nothing, alpha is capped at 0.99, and a pixel stops before the splat that would
 // take its transmittance below 1e-4.
 #include <torch/extension.h>
@@ -14,40 +16,42 @@
 
 namespace {
 
-constexpr float kAlphaMin = 1.0f / 255.0f;
-constexpr float kAlphaMax = 0.99f;
-constexpr float kTMin = 1e-4f;
-constexpr float kCutoff2 = 9.0f;
+// double, cast to the dtype compared in, as torch casts composite.py's Python constants
+constexpr double kAlphaMin = 1.0 / 255.0;
+constexpr double kAlphaMax = 0.99;
+constexpr double kTMin = 1e-4;
+constexpr double kCutoff2 = 9.0;
 
+template <typename T>
 struct Views {
-  const float* means;
-  const float* conics;
-  const float* opac;
-  const float* colors;
+  const T* means;
+  const T* conics;
+  const T* opac;
+  const T* colors;
   const int64_t* offsets;
   const int64_t* ids;
   int64_t C, width, height, tile, tiles_x;
 };
 
-Views views(const torch::Tensor& means, const torch::Tensor& conics, const torch::Tensor& opac,
-            const torch::Tensor& colors, const torch::Tensor& offsets, const torch::Tensor& ids, int64_t width,
-            int64_t height, int64_t tile) {
-  TORCH_CHECK(means.scalar_type() == torch::kFloat32 && means.is_contiguous(), "means2d: contiguous float32");
-  TORCH_CHECK(conics.scalar_type() == torch::kFloat32 && conics.is_contiguous(), "conics: contiguous float32");
-  TORCH_CHECK(opac.scalar_type() == torch::kFloat32 && opac.is_contiguous(), "opacities: contiguous float32");
-  TORCH_CHECK(colors.scalar_type() == torch::kFloat32 && colors.is_contiguous(), "colours: contiguous float32");
+template <typename T>
+Views<T> views(const torch::Tensor& means, const torch::Tensor& conics, const torch::Tensor& opac,
+               const torch::Tensor& colors, const torch::Tensor& offsets, const torch::Tensor& ids, int64_t width,
+               int64_t height, int64_t tile) {
+  for (const auto* t : {&means, &conics, &opac, &colors})
+    TORCH_CHECK(t->scalar_type() == means.scalar_type() && t->is_contiguous(), "splats: contiguous, one dtype");
   TORCH_CHECK(offsets.scalar_type() == torch::kInt64 && ids.scalar_type() == torch::kInt64, "int64 entries");
   const int64_t tiles_x = (width + tile - 1) / tile;
-  return {means.data_ptr<float>(), conics.data_ptr<float>(), opac.data_ptr<float>(), colors.data_ptr<float>(),
+  return {means.data_ptr<T>(), conics.data_ptr<T>(), opac.data_ptr<T>(), colors.data_ptr<T>(),
           offsets.data_ptr<int64_t>(), ids.data_ptr<int64_t>(), colors.size(1), width, height, tile, tiles_x};
 }
 
 // Mahalanobis^2 of pixel (px, py) to splat s, and dx, dy (pixel - mean).
-inline float maha2(const Views& v, int64_t s, float px, float py, float& dx, float& dy) {
+template <typename T>
+inline T maha2(const Views<T>& v, int64_t s, T px, T py, T& dx, T& dy) {
   dx = px - v.means[2 * s];
   dy = py - v.means[2 * s + 1];
-  const float* q = v.conics + 3 * s;
-  return q[0] * dx * dx + 2.0f * q[1] * dx * dy + q[2] * dy * dy;
+  const T* q = v.conics + 3 * s;
+  return q[0] * dx * dx + 2 * q[1] * dx * dy + q[2] * dy * dy;
 }
 
 }  // namespace
@@ -69,7 +73,7 @@ inline float box_min(float dx_lo, float dx_hi, float dy_lo, float dy_hi, float a
 template <typename F>
 inline void tiles_of(const float* means, const float* conics, const float* opac, int64_t s, int64_t tile,
                      int64_t tiles_x, int64_t tiles_y, F&& f) {
-  const float reach = std::min(2.0f * std::log(std::max(opac[s], 1e-30f) / kAlphaMin), kCutoff2);
+  const float reach = std::min(2.0f * std::log(std::max(opac[s], 1e-30f) / float(kAlphaMin)), float(kCutoff2));
   if (!(reach > 0.0f)) return;  // opacity below 1/255: draws nothing anywhere
   const float mx = means[2 * s], my = means[2 * s + 1];
   const float a = conics[3 * s], b = conics[3 * s + 1], c = conics[3 * s + 2];
@@ -141,122 +145,122 @@ std::vector<torch::Tensor> bin_tiles(torch::Tensor means, torch::Tensor conics, 
 std::vector<torch::Tensor> composite_forward(torch::Tensor means, torch::Tensor conics, torch::Tensor opac,
                                              torch::Tensor colors, torch::Tensor offsets, torch::Tensor ids,
                                              int64_t width, int64_t height, int64_t tile) {
-  const Views v = views(means, conics, opac, colors, offsets, ids, width, height, tile);
-  const int64_t C = v.C;
+  const int64_t C = colors.size(1);
   auto image = torch::zeros({height, width, C}, means.options());
   auto T_out = torch::ones({height, width}, means.options());
   auto last = torch::zeros({height, width}, offsets.options().dtype(torch::kInt32));
-  float* img = image.data_ptr<float>();
-  float* Tp = T_out.data_ptr<float>();
-  int32_t* lastp = last.data_ptr<int32_t>();
-  const int64_t n_tiles = offsets.size(0) - 1;
-  at::parallel_for(0, n_tiles, 1, [&](int64_t t0, int64_t t1) {
-    std::vector<float> acc(C);
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t e0 = v.offsets[t], e1 = v.offsets[t + 1];
-      if (e0 == e1) continue;
-      const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
-      for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
-        for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
-          float T = 1.0f;
-          std::fill(acc.begin(), acc.end(), 0.0f);
-          int64_t e = e0;
-          for (; e < e1; ++e) {
-            const int64_t s = v.ids[e];
-            float dx, dy;
-            const float m2 = maha2(v, s, float(x), float(y), dx, dy);
-            if (m2 > kCutoff2) continue;
-            const float alpha = std::min(v.opac[s] * std::exp(-0.5f * m2), kAlphaMax);
-            if (alpha < kAlphaMin) continue;
-            const float next_T = T * (1.0f - alpha);
-            if (next_T < kTMin) break;
-            const float w = alpha * T;
-            const float* c = v.colors + C * s;
-            for (int64_t k = 0; k < C; ++k) acc[k] += w * c[k];
-            T = next_T;
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "composite_forward", [&] {
+    using T = scalar_t;
+    const Views<T> v = views<T>(means, conics, opac, colors, offsets, ids, width, height, tile);
+    T* img = image.data_ptr<T>();
+    T* Tp = T_out.data_ptr<T>();
+    int32_t* lastp = last.data_ptr<int32_t>();
+    at::parallel_for(0, offsets.size(0) - 1, 1, [&](int64_t t0, int64_t t1) {
+      std::vector<T> acc(C);
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t e0 = v.offsets[t], e1 = v.offsets[t + 1];
+        if (e0 == e1) continue;
+        const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
+        for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
+          for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
+            T trans = 1;
+            std::fill(acc.begin(), acc.end(), T(0));
+            int64_t e = e0;
+            for (; e < e1; ++e) {
+              const int64_t s = v.ids[e];
+              T dx, dy;
+              const T m2 = maha2(v, s, T(x), T(y), dx, dy);
+              if (m2 > T(kCutoff2)) continue;
+              const T alpha = std::min(v.opac[s] * std::exp(T(-0.5) * m2), T(kAlphaMax));
+              if (alpha < T(kAlphaMin)) continue;
+              const T next = trans * (1 - alpha);
+              if (next < T(kTMin)) break;
+              const T w = alpha * trans;
+              const T* c = v.colors + C * s;
+              for (int64_t k = 0; k < C; ++k) acc[k] += w * c[k];
+              trans = next;
+            }
+            const int64_t p = y * width + x;
+            for (int64_t k = 0; k < C; ++k) img[p * C + k] = acc[k];
+            Tp[p] = trans;
+            lastp[p] = int32_t(e - e0);
           }
-          const int64_t p = y * width + x;
-          for (int64_t k = 0; k < C; ++k) img[p * C + k] = acc[k];
-          Tp[p] = T;
-          lastp[p] = int32_t(e - e0);
         }
       }
-    }
+    });
   });
   return {image, T_out, last};
 }
 
 // Gradients per entry (E, 6 + C): d/d mean (2), d/d conic (3), d/d opacity, d/d colour (C). Each entry belongs to
-// one tile and a tile to one thread, so no two threads write one row; the caller sums the rows per splat.
+// one tile and a tile to one thread, so no two threads write one row, and the caller's sum per splat does not
+// depend on the threads.
 torch::Tensor composite_backward(torch::Tensor means, torch::Tensor conics, torch::Tensor opac,
                                  torch::Tensor colors, torch::Tensor offsets, torch::Tensor ids, int64_t width,
                                  int64_t height, int64_t tile, torch::Tensor T_final, torch::Tensor last,
                                  torch::Tensor g_image, torch::Tensor g_T) {
-  const Views v = views(means, conics, opac, colors, offsets, ids, width, height, tile);
-  const int64_t C = v.C, R = 6 + C;
+  const int64_t C = colors.size(1), R = 6 + C;
   TORCH_CHECK(g_image.is_contiguous() && g_T.is_contiguous(), "gradients: contiguous");
   auto grads = torch::zeros({ids.size(0), R}, means.options());
-  float* G = grads.data_ptr<float>();
-  const float* Tf = T_final.data_ptr<float>();
-  const int32_t* lastp = last.data_ptr<int32_t>();
-  const float* gi = g_image.data_ptr<float>();
-  const float* gT = g_T.data_ptr<float>();
-  const int64_t n_tiles = offsets.size(0) - 1;
-  at::parallel_for(0, n_tiles, 1, [&](int64_t t0, int64_t t1) {
-    for (int64_t t = t0; t < t1; ++t) {
-      const int64_t e0 = v.offsets[t];
-      if (e0 == v.offsets[t + 1]) continue;
-      const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
-      for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
-        for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
-          const int64_t p = y * width + x;
-          const float T_end = Tf[p];
-          const float* g_col = gi + p * C;
-          const float tail = gT[p] * T_end;  // d/d(final T) times final T
-          float T = T_end;                   // transmittance after the entry, walking back to front
-          float behind = 0.0f;               // sum over the splats behind of w * (dL/dcolour . colour)
-          for (int64_t e = e0 + lastp[p] - 1; e >= e0; --e) {
-            const int64_t s = v.ids[e];
-            float dx, dy;
-            const float m2 = maha2(v, s, float(x), float(y), dx, dy);
-            if (m2 > kCutoff2) continue;
-            const float gauss = std::exp(-0.5f * m2);
-            const float raw = v.opac[s] * gauss;
-            const float alpha = std::min(raw, kAlphaMax);
-            if (alpha < kAlphaMin) continue;
-            const float T_before = T / (1.0f - alpha);
-            const float w = alpha * T_before;
-            const float* c = v.colors + C * s;
-            float* g = G + R * e;
-            float dot = 0.0f;
-            for (int64_t k = 0; k < C; ++k) {
-              dot += g_col[k] * c[k];
-              g[6 + k] += w * g_col[k];
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "composite_backward", [&] {
+    using T = scalar_t;
+    const Views<T> v = views<T>(means, conics, opac, colors, offsets, ids, width, height, tile);
+    T* G = grads.data_ptr<T>();
+    const T* Tf = T_final.data_ptr<T>();
+    const int32_t* lastp = last.data_ptr<int32_t>();
+    const T* gi = g_image.data_ptr<T>();
+    const T* gT = g_T.data_ptr<T>();
+    at::parallel_for(0, offsets.size(0) - 1, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t e0 = v.offsets[t];
+        if (e0 == v.offsets[t + 1]) continue;
+        const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
+        for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
+          for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
+            const int64_t p = y * width + x;
+            const T T_end = Tf[p];
+            const T* g_col = gi + p * C;
+            const T tail = gT[p] * T_end;  // d/d(final T) times final T
+            T trans = T_end;               // transmittance after the entry, walking back to front
+            T behind = 0;                  // sum over the splats behind of w * (dL/dcolour . colour)
+            for (int64_t e = e0 + lastp[p] - 1; e >= e0; --e) {
+              const int64_t s = v.ids[e];
+              T dx, dy;
+              const T m2 = maha2(v, s, T(x), T(y), dx, dy);
+              if (m2 > T(kCutoff2)) continue;
+              const T gauss = std::exp(T(-0.5) * m2);
+              const T raw = v.opac[s] * gauss;
+              const T alpha = std::min(raw, T(kAlphaMax));
+              if (alpha < T(kAlphaMin)) continue;
+              const T before = trans / (1 - alpha);
+              const T w = alpha * before;
+              const T* c = v.colors + C * s;
+              T* g = G + R * e;
+              T dot = 0;
+              for (int64_t k = 0; k < C; ++k) {
+                dot += g_col[k] * c[k];
+                g[6 + k] += w * g_col[k];
+              }
+              // C = sum_k alpha_k T_k c_k, T = prod (1 - alpha_k): d/d alpha = T_i c_i - (behind + T) / (1 - alpha_i)
+              const T g_alpha = before * dot - (behind + tail) / (1 - alpha);
+              behind += w * dot;
+              trans = before;
+              if (raw > T(kAlphaMax)) continue;  // capped: alpha does not move with the splat
+              const T g_raw = g_alpha * gauss;   // d/d opacity
+              const T g_m = T(-0.5) * g_raw * v.opac[s];  // d/d maha^2
+              const T* q = v.conics + 3 * s;
+              const T gx = g_m * dx, gy = g_m * dy;
+              g[0] += -2 * (q[0] * gx + q[1] * gy);
+              g[1] += -2 * (q[1] * gx + q[2] * gy);
+              g[2] += gx * dx;
+              g[3] += 2 * gx * dy;
+              g[4] += gy * dy;
+              g[5] += g_raw;
             }
-            const float g_alpha = T_before * dot - (behind + tail) / (1.0f - alpha);
-            behind += w * dot;
-            T = T_before;
-            if (raw > kAlphaMax) continue;  // capped: alpha does not move with the splat
-            const float g_raw = g_alpha * gauss;  // d/d opacity
-            const float g_m = -0.5f * g_raw * v.opac[s];  // d/d maha^2
-            const float* q = v.conics + 3 * s;
-            const float gx = g_m * dx, gy = g_m * dy;
-            g[0] += -2.0f * (q[0] * gx + q[1] * gy);
-            g[1] += -2.0f * (q[1] * gx + q[2] * gy);
-            g[2] += gx * dx;
-            g[3] += 2.0f * gx * dy;
-            g[4] += gy * dy;
-            g[5] += g_raw;
           }
         }
       }
-    }
+    });
   });
   return grads;
-}
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("bin_tiles", &bin_tiles, "(tile, splat) entries, sorted by tile then depth");
-  m.def("composite_forward", &composite_forward, "tile compositing, forward");
-  m.def("composite_backward", &composite_backward, "tile compositing, per-entry gradients");
 }

@@ -60,7 +60,14 @@ class Projected:
 
 
 def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor,
-            K_33: torch.Tensor, width: int, height: int) -> Projected:
+            K_33: torch.Tensor, width: int, height: int, compiled: bool = False) -> Projected:
+    """``compiled``: the same in C++ (``native.native_project``; the camera then takes no gradient), where
+    ``native.available()``; this torch code is its reference."""
+    if compiled:
+        from mace_engine.render import native
+
+        return Projected(*native.native_project(means_N3, quats_N4, scales_N3, w2c_44, K_33, width, height,
+                                                (NEAR, LOW_PASS_PX2, CUTOFF_SIGMA)))
     R = w2c_44[:3, :3]
     cam_N3, zs, valid, ux, uy = _camera_frame(means_N3, w2c_44, K_33, width, height)
     z = cam_N3[:, 2]

@@ -6,7 +6,7 @@ Before a differentiable pass over long lists (many Gaussians behind each pixel, 
 no-gradient pass drops the (tile, splat) pairs that draw nothing at any of the tile's pixels (behind opaque
 splats, or missing every pixel centre): exact, since such a pair composites as a factor of 1 and has zero
 gradient. The compositor's backward is hand-written (``composite.fused_composite``) and keeps no per-pair
-intermediates between the passes. Where the compiled compositor is built (``native``, float32), it composites
+intermediates between the passes. Where the compiled renderer is built (``native``), it bins and composites
 instead: one pixel at a time along its tile's list, stopping where the pixel is opaque, so neither padding nor
 the pruning pass is needed. ``fast=False`` is the plain path, for benchmarks: 3-sigma squares, every pair,
 autograd through ``composite.composite``.
@@ -25,9 +25,9 @@ from mace_engine.render.projection import CUTOFF_SIGMA
 #: of 0.5 s at 320x240); the fox's fused merged set gives 356, of which 61 % draw nothing.
 PRUNE_MIN_LIST = 128
 
-#: The compiled compositor's tile (px). Smaller tiles mean shorter lists per pixel but more (tile, splat) pairs to
-#: bin: at 320x240, 4 / 8 / 16 px took 0.11 / 0.10 / 0.16 s a step with one Gaussian per pixel and 0.57 / 0.36 /
-#: 0.37 s with 8 layers (binning + forward + backward; docs/results/LOG.md, "A compiled compositor").
+#: The compiled path's tile (px). Smaller tiles mean shorter lists per pixel but more (tile, splat) pairs to bin:
+#: a 320x240 step (projection, binning, compositing, backward) took 0.100 / 0.109 / 0.168 s at 4 / 8 / 16 px with
+#: one Gaussian per pixel and 0.367 / 0.319 / 0.390 s with 8 layers (docs/results/LOG.md, "A compiled renderer").
 NATIVE_TILE = 8
 
 
@@ -145,8 +145,8 @@ def rasterize(means2d_N2, conics_N3, opacities_N, colors_NC, depths_N, radii_N, 
     """Image (H, W, C) and alpha (H, W) = 1 - final transmittance; differentiable in means2d, conics,
     opacities and colours. ``fast=False``: the plain path (3-sigma squares, no pruning, autograd's
     backward), the same values; kept so ``mace bench raster`` measures what the fast path buys. ``compiled``
-    (fast path only): composite with ``native`` in ``NATIVE_TILE`` px tiles (then ``tile`` is not used); None:
-    wherever it is built and the inputs are float32 (float64 composites in torch: the tests' gradchecks)."""
+    (fast path only): bin and composite with ``native`` in ``NATIVE_TILE`` px tiles (then ``tile`` is not
+    used); None: wherever it is built and the inputs are float32."""
     dtype = means2d_N2.dtype
     if compiled is None:
         compiled = fast and dtype == torch.float32 and native.available()
