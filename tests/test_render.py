@@ -364,3 +364,23 @@ def test_compiled_renderer_can_be_turned_off():
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["False", "MACE_NATIVE=0", "0.9"]
+
+
+def test_a_lock_left_by_a_killed_build_is_removed(tmp_path, monkeypatch):
+    """torch waits for ever on a build lock; one older than a build takes is removed, a fresh one is kept."""
+    import os
+    import time
+
+    from mace_engine.render import native
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    folder = native._build_directory()
+    assert folder.is_dir() and tmp_path in folder.parents
+    lock = folder / "lock"
+    lock.write_text("")
+    old = time.time() - 2 * native.STALE_LOCK_S
+    os.utime(lock, (old, old))
+    assert native._build_directory() == folder and not lock.exists()
+    lock.write_text("")  # a build running now
+    native._build_directory()
+    assert lock.exists()

@@ -3,15 +3,17 @@
 time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
 (``projection.project``, ``rasterize``) is the reference the tests hold it to.
 
-Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja; the build is cached by torch,
-in ``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``). Where it cannot be built, ``available()`` is
-False, the reason is logged once, and the rasterizer composites in torch (``composite.fused_composite``): the
-same image and gradients, slower. ``MACE_NATIVE=0`` turns it off.
+Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja), and cached under
+``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``, a folder per torch and Python version. Where it cannot
+be built, ``available()`` is False, the reason is logged once, and ``render`` runs in torch: the same images and
+gradients, slower. ``MACE_NATIVE=0`` turns it off.
 """
 from __future__ import annotations
 
 import logging
 import os
+import sys
+import time
 from pathlib import Path
 
 import torch
@@ -32,12 +34,34 @@ def _load():
         return None
     try:
         from torch.utils.cpp_extension import load
+        log.info("loading the compiled renderer (built on first use: about a minute, then cached)")
         _module = load(name="mace_native_render", sources=[str(p) for p in _SOURCES],
-                       extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=False)
+                       extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"],
+                       build_directory=str(_build_directory()), verbose=False)
     except Exception as exc:  # no compiler, no ninja, a failed build: the torch path still draws
         _failed = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
         log.warning("the compiled renderer could not be built (%s); rendering in torch, slower", _failed)
     return _module
+
+
+#: A build lock older than this was left by a killed build (a build takes about a minute); torch would wait on it
+#: for ever.
+STALE_LOCK_S = 600
+
+
+def _build_directory() -> Path:
+    """Where the build is cached: torch's extensions root, a folder per torch and Python version (torch rebuilds
+    when the sources change, not when torch does). A lock a killed build left is removed."""
+    from torch.utils.cpp_extension import get_default_build_root
+
+    root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root())
+    folder = root / f"mace-torch{torch.__version__}-py{sys.version_info.major}{sys.version_info.minor}" / "render"
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / "lock"
+    if lock.exists() and time.time() - lock.stat().st_mtime > STALE_LOCK_S:
+        log.warning("removing %s, left by a build that did not finish", lock)
+        lock.unlink(missing_ok=True)
+    return folder
 
 
 def available() -> bool:

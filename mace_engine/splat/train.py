@@ -13,7 +13,7 @@ import torch
 from export.conventions import matrix_to_quat_wxyz
 from export.sh import C0
 from mace_engine.progress import Progress
-from mace_engine.render import Gaussians, render
+from mace_engine.render import Gaussians, native, render
 from mace_engine.splat.head import GaussianHead
 from mace_engine.splat.metrics import dssim_loss, psnr
 from mace_engine.splat.views import SplatView
@@ -80,6 +80,7 @@ def train_gaussian_head(head: GaussianHead, views: list[SplatView], cfg: SplatCo
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr_start, weight_decay=1e-4)
     budget = 60.0 * cfg.minutes
     history = []
+    native.available()  # a first build of the compiled renderer (about a minute) before the clock starts
     t0 = time.perf_counter()
     step = 0
     head.train()
