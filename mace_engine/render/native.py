@@ -110,8 +110,8 @@ def native_composite(means2d_N2: torch.Tensor, conics_N3: torch.Tensor, opacitie
                      colors_NC: torch.Tensor, offsets_T: torch.Tensor, splat_E: torch.Tensor, width: int,
                      height: int, tile: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Colour (H, W, C) and final transmittance (H, W) of the entries ``native_bin`` gives (tile offsets and
-    splat ids), float32 or float64 (one dtype), differentiable in the means, conics, opacities and colours. Call only where
-    ``available()``."""
+    splat ids), float32 or float64 (one dtype), differentiable in the means, conics, opacities and colours. Call
+    only where ``available()``."""
     return _NativeComposite.apply(means2d_N2, conics_N3, opacities_N, colors_NC, offsets_T, splat_E, width, height,
                                   tile)
 

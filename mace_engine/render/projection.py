@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from mace_engine.render import native
+
 #: Added to the 2D covariance's diagonal (px^2): the reference's low-pass filter, so every splat covers
 #: at least about a pixel.
 LOW_PASS_PX2 = 0.3
@@ -64,8 +66,6 @@ def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Ten
     """``compiled``: the same in C++ (``native.native_project``; the camera then takes no gradient), where
     ``native.available()``; this torch code is its reference."""
     if compiled:
-        from mace_engine.render import native
-
         return Projected(*native.native_project(means_N3, quats_N4, scales_N3, w2c_44, K_33, width, height,
                                                 (NEAR, LOW_PASS_PX2, CUTOFF_SIGMA)))
     R = w2c_44[:3, :3]
