@@ -22,26 +22,37 @@ log = logging.getLogger(__name__)
 
 _SOURCES = [Path(__file__).with_name(f"native_{part}.cpp") for part in ("bindings", "composite", "project")]
 _module = None
-_failed: str | None = None
+_failed: str | None = None  # why it is not built (or, where it was built without OpenMP, why not with it)
+_tried = False
 
 
 def _load():
-    global _module, _failed
-    if _module is not None or _failed is not None:
+    global _module, _failed, _tried
+    if _tried:
         return _module
+    _tried = True
     if os.environ.get("MACE_NATIVE", "1") == "0":
         _failed = "MACE_NATIVE=0"
         return None
-    try:
-        from torch.utils.cpp_extension import load
-        log.info("loading the compiled renderer (built on first use: about a minute, then cached)")
-        _module = load(name="mace_native_render", sources=[str(p) for p in _SOURCES],
-                       extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"],
-                       build_directory=str(_build_directory()), verbose=False)
-    except Exception as exc:  # no compiler, no ninja, a failed build: the torch path still draws
-        _failed = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
-        log.warning("the compiled renderer could not be built (%s); rendering in torch, slower", _failed)
-    return _module
+    from torch.utils.cpp_extension import load
+
+    log.info("loading the compiled renderer (built on first use: about a minute, then cached)")
+    # With OpenMP (both cores), else without (one core: a compiler without OpenMP, as Apple's clang)
+    for openmp in (["-fopenmp"], []):
+        try:
+            _module = load(name="mace_native_render", sources=[str(p) for p in _SOURCES],
+                           extra_cflags=["-O3", *openmp], extra_ldflags=openmp,
+                           build_directory=str(_build_directory()), verbose=False)
+        except Exception as exc:  # no compiler, no ninja, a failed build: the torch path still draws
+            _failed = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+            continue
+        if not openmp:
+            log.warning("the compiled renderer was built without OpenMP (%s): it runs on one core", _failed)
+        else:
+            _failed = None
+        return _module
+    log.warning("the compiled renderer could not be built (%s); rendering in torch, slower", _failed)
+    return None
 
 
 #: A build lock older than this was left by a killed build (a build takes about a minute); torch would wait on it
@@ -70,7 +81,8 @@ def available() -> bool:
 
 
 def why_not() -> str | None:
-    """Why it is not available (None when it is, or before the first ``available()``)."""
+    """Why it is not available (None when it is, or before the first ``available()``; where it was built without
+    OpenMP, why not with it)."""
     return _failed
 
 

@@ -1,6 +1,6 @@
 // Tile binning and compositing in C++: the same maths as rasterize.bin_tiles (its ellipse test) and
 // composite.py (splat_alphas + _blend, and _FusedComposite's backward), one pixel at a time along its tile's
-// depth-sorted list, tiles in parallel. Built on first use by native.py (torch.utils.cpp_extension); where it
+// depth-sorted list, tiles in parallel (OpenMP, dynamic). Built on first use by native.py (torch.utils.cpp_extension); where it
 // cannot be built the torch path draws instead.
 //
 // Inputs (contiguous; compositing in float32 or float64, binning in float32): means2d (N, 2) pixels (OpenCV:
@@ -155,39 +155,41 @@ std::vector<torch::Tensor> composite_forward(torch::Tensor means, torch::Tensor 
     T* img = image.data_ptr<T>();
     T* Tp = T_out.data_ptr<T>();
     int32_t* lastp = last.data_ptr<int32_t>();
-    at::parallel_for(0, offsets.size(0) - 1, 1, [&](int64_t t0, int64_t t1) {
+    const int64_t n_tiles = offsets.size(0) - 1;
+    // Tiles' lists differ in length (sky against street), so threads take tiles as they finish, not one block
+    // each as at::parallel_for would; built without OpenMP, this runs on one thread.
+    _Pragma("omp parallel for schedule(dynamic, 16)")  // _Pragma: inside AT_DISPATCH's macro argument
+    for (int64_t t = 0; t < n_tiles; ++t) {
+      const int64_t e0 = v.offsets[t], e1 = v.offsets[t + 1];
+      if (e0 == e1) continue;
       std::vector<T> acc(C);
-      for (int64_t t = t0; t < t1; ++t) {
-        const int64_t e0 = v.offsets[t], e1 = v.offsets[t + 1];
-        if (e0 == e1) continue;
-        const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
-        for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
-          for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
-            T trans = 1;
-            std::fill(acc.begin(), acc.end(), T(0));
-            int64_t e = e0;
-            for (; e < e1; ++e) {
-              const int64_t s = v.ids[e];
-              T dx, dy;
-              const T m2 = maha2(v, s, T(x), T(y), dx, dy);
-              if (m2 > T(kCutoff2)) continue;
-              const T alpha = std::min(v.opac[s] * std::exp(T(-0.5) * m2), T(kAlphaMax));
-              if (alpha < T(kAlphaMin)) continue;
-              const T next = trans * (1 - alpha);
-              if (next < T(kTMin)) break;
-              const T w = alpha * trans;
-              const T* c = v.colors + C * s;
-              for (int64_t k = 0; k < C; ++k) acc[k] += w * c[k];
-              trans = next;
-            }
-            const int64_t p = y * width + x;
-            for (int64_t k = 0; k < C; ++k) img[p * C + k] = acc[k];
-            Tp[p] = trans;
-            lastp[p] = int32_t(e - e0);
+      const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
+      for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
+        for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
+          T trans = 1;
+          std::fill(acc.begin(), acc.end(), T(0));
+          int64_t e = e0;
+          for (; e < e1; ++e) {
+            const int64_t s = v.ids[e];
+            T dx, dy;
+            const T m2 = maha2(v, s, T(x), T(y), dx, dy);
+            if (m2 > T(kCutoff2)) continue;
+            const T alpha = std::min(v.opac[s] * std::exp(T(-0.5) * m2), T(kAlphaMax));
+            if (alpha < T(kAlphaMin)) continue;
+            const T next = trans * (1 - alpha);
+            if (next < T(kTMin)) break;
+            const T w = alpha * trans;
+            const T* c = v.colors + C * s;
+            for (int64_t k = 0; k < C; ++k) acc[k] += w * c[k];
+            trans = next;
           }
+          const int64_t p = y * width + x;
+          for (int64_t k = 0; k < C; ++k) img[p * C + k] = acc[k];
+          Tp[p] = trans;
+          lastp[p] = int32_t(e - e0);
         }
       }
-    });
+    }
   });
   return {image, T_out, last};
 }
@@ -210,57 +212,57 @@ torch::Tensor composite_backward(torch::Tensor means, torch::Tensor conics, torc
     const int32_t* lastp = last.data_ptr<int32_t>();
     const T* gi = g_image.data_ptr<T>();
     const T* gT = g_T.data_ptr<T>();
-    at::parallel_for(0, offsets.size(0) - 1, 1, [&](int64_t t0, int64_t t1) {
-      for (int64_t t = t0; t < t1; ++t) {
-        const int64_t e0 = v.offsets[t];
-        if (e0 == v.offsets[t + 1]) continue;
-        const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
-        for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
-          for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
-            const int64_t p = y * width + x;
-            const T T_end = Tf[p];
-            const T* g_col = gi + p * C;
-            const T tail = gT[p] * T_end;  // d/d(final T) times final T
-            T trans = T_end;               // transmittance after the entry, walking back to front
-            T behind = 0;                  // sum over the splats behind of w * (dL/dcolour . colour)
-            for (int64_t e = e0 + lastp[p] - 1; e >= e0; --e) {
-              const int64_t s = v.ids[e];
-              T dx, dy;
-              const T m2 = maha2(v, s, T(x), T(y), dx, dy);
-              if (m2 > T(kCutoff2)) continue;
-              const T gauss = std::exp(T(-0.5) * m2);
-              const T raw = v.opac[s] * gauss;
-              const T alpha = std::min(raw, T(kAlphaMax));
-              if (alpha < T(kAlphaMin)) continue;
-              const T before = trans / (1 - alpha);
-              const T w = alpha * before;
-              const T* c = v.colors + C * s;
-              T* g = G + R * e;
-              T dot = 0;
-              for (int64_t k = 0; k < C; ++k) {
-                dot += g_col[k] * c[k];
-                g[6 + k] += w * g_col[k];
-              }
-              // C = sum_k alpha_k T_k c_k, T = prod (1 - alpha_k): d/d alpha = T_i c_i - (behind + T) / (1 - alpha_i)
-              const T g_alpha = before * dot - (behind + tail) / (1 - alpha);
-              behind += w * dot;
-              trans = before;
-              if (raw > T(kAlphaMax)) continue;  // capped: alpha does not move with the splat
-              const T g_raw = g_alpha * gauss;   // d/d opacity
-              const T g_m = T(-0.5) * g_raw * v.opac[s];  // d/d maha^2
-              const T* q = v.conics + 3 * s;
-              const T gx = g_m * dx, gy = g_m * dy;
-              g[0] += -2 * (q[0] * gx + q[1] * gy);
-              g[1] += -2 * (q[1] * gx + q[2] * gy);
-              g[2] += gx * dx;
-              g[3] += 2 * gx * dy;
-              g[4] += gy * dy;
-              g[5] += g_raw;
+    const int64_t n_tiles = offsets.size(0) - 1;
+    _Pragma("omp parallel for schedule(dynamic, 16)")  // _Pragma: inside AT_DISPATCH's macro argument
+    for (int64_t t = 0; t < n_tiles; ++t) {
+      const int64_t e0 = v.offsets[t];
+      if (e0 == v.offsets[t + 1]) continue;
+      const int64_t x0 = (t % v.tiles_x) * tile, y0 = (t / v.tiles_x) * tile;
+      for (int64_t y = y0; y < std::min(y0 + tile, height); ++y) {
+        for (int64_t x = x0; x < std::min(x0 + tile, width); ++x) {
+          const int64_t p = y * width + x;
+          const T T_end = Tf[p];
+          const T* g_col = gi + p * C;
+          const T tail = gT[p] * T_end;  // d/d(final T) times final T
+          T trans = T_end;               // transmittance after the entry, walking back to front
+          T behind = 0;                  // sum over the splats behind of w * (dL/dcolour . colour)
+          for (int64_t e = e0 + lastp[p] - 1; e >= e0; --e) {
+            const int64_t s = v.ids[e];
+            T dx, dy;
+            const T m2 = maha2(v, s, T(x), T(y), dx, dy);
+            if (m2 > T(kCutoff2)) continue;
+            const T gauss = std::exp(T(-0.5) * m2);
+            const T raw = v.opac[s] * gauss;
+            const T alpha = std::min(raw, T(kAlphaMax));
+            if (alpha < T(kAlphaMin)) continue;
+            const T before = trans / (1 - alpha);
+            const T w = alpha * before;
+            const T* c = v.colors + C * s;
+            T* g = G + R * e;
+            T dot = 0;
+            for (int64_t k = 0; k < C; ++k) {
+              dot += g_col[k] * c[k];
+              g[6 + k] += w * g_col[k];
             }
+            // C = sum_k alpha_k T_k c_k, T = prod (1 - alpha_k): d/d alpha = T_i c_i - (behind + T) / (1 - alpha_i)
+            const T g_alpha = before * dot - (behind + tail) / (1 - alpha);
+            behind += w * dot;
+            trans = before;
+            if (raw > T(kAlphaMax)) continue;  // capped: alpha does not move with the splat
+            const T g_raw = g_alpha * gauss;   // d/d opacity
+            const T g_m = T(-0.5) * g_raw * v.opac[s];  // d/d maha^2
+            const T* q = v.conics + 3 * s;
+            const T gx = g_m * dx, gy = g_m * dy;
+            g[0] += -2 * (q[0] * gx + q[1] * gy);
+            g[1] += -2 * (q[1] * gx + q[2] * gy);
+            g[2] += gx * dx;
+            g[3] += 2 * gx * dy;
+            g[4] += gy * dy;
+            g[5] += g_raw;
           }
         }
       }
-    });
+    }
   });
   return grads;
 }
