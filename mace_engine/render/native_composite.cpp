@@ -1,7 +1,7 @@
 // Tile binning and compositing in C++: the same maths as rasterize.bin_tiles (its ellipse test) and
 // composite.py (splat_alphas + _blend, and _FusedComposite's backward), one pixel at a time along its tile's
-// depth-sorted list, tiles in parallel (OpenMP, dynamic). Built on first use by native.py (torch.utils.cpp_extension); where it
-// cannot be built the torch path draws instead.
+// depth-sorted list, tiles in parallel (OpenMP, dynamic). Built on first use by native.py
+// (torch.utils.cpp_extension); where it cannot be built the torch path draws instead.
 //
 // Inputs (contiguous; compositing in float32 or float64, binning in float32): means2d (N, 2) pixels (OpenCV:
 // the top-left pixel's centre is (0, 0)), conics (N, 3) the inverse 2D covariance (a, b, c), opacities (N),
