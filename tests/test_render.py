@@ -333,6 +333,36 @@ def test_compiled_projection_matches_torch(native_built):
         torch.testing.assert_close(x, y, atol=1e-12 * float(y.abs().max()), rtol=1e-10)
 
 
+@pytest.mark.parametrize("tile", [4, 8, 16])
+def test_compiled_binning_gives_the_torch_pairs(tile, native_built):
+    """``native.native_bin`` yields exactly ``rasterize.bin_tiles``' (tile, splat) pairs with its ellipse test,
+    in the same order (tile, then front to back), over tiles cut by the image's edges, splats partly off screen,
+    flat and large ones, ties in depth and opacities below 1/255 (which draw nothing and bin nowhere)."""
+    from mace_engine.render import native
+
+    g = scene(n=3000, seed=7, dtype=torch.float32)
+    gen = torch.Generator().manual_seed(8)
+    g.means_N3 = g.means_N3 * torch.tensor([1.6, 1.6, 1.0])  # a share lands off screen, some half on
+    g.scales_N3[:300, 0] *= 12.0  # long, thin ellipses across many tiles
+    g.opacities_N[:200] = torch.rand(200, generator=gen) * 2 / 255  # about half below 1/255
+    g.means_N3[300:400, 2] = g.means_N3[300, 2]  # ties in depth: the stable sorts keep the id order
+    c2w, K, W, H = camera(W=70, H=53, dtype=torch.float32)
+    w2c = torch.linalg.inv(c2w)
+    p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K, W, H)
+    tile_E, splat_E = bin_tiles(p.means2d_N2, p.radii_N, p.depths_N, p.valid_N, H, W, tile, p.conics_N3,
+                                g.opacities_N)
+    offsets_T, native_splat_E = native.native_bin(p.means2d_N2, p.conics_N3, g.opacities_N, p.depths_N, p.valid_N,
+                                                  W, H, tile)
+    tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
+    assert len(offsets_T) == tw * th + 1
+    native_tile_E = torch.repeat_interleave(torch.arange(tw * th), offsets_T.diff())
+    faint = torch.nonzero(g.opacities_N < 1 / 255).squeeze(1)
+    assert 50 < len(faint) and not torch.isin(splat_E, faint).any()
+    assert 0.5 * len(g.opacities_N) < int(p.valid_N.sum()) < len(g.opacities_N)  # some are off screen
+    assert len(tile_E) > 2 * len(torch.unique(splat_E))  # splats cover several tiles
+    assert torch.equal(native_tile_E, tile_E) and torch.equal(native_splat_E, splat_E)
+
+
 def test_gradcheck_compiled_float64(native_built):
     """The C++ backward passes (projection and compositing) against finite differences."""
     g = scene(n=6, seed=1, degree=0)
