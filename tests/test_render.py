@@ -363,6 +363,24 @@ def test_compiled_binning_gives_the_torch_pairs(tile, native_built):
     assert torch.equal(native_tile_E, tile_E) and torch.equal(native_splat_E, splat_E)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_depth_order_is_torchs_stable_argsort(dtype, native_built):
+    """The C++ radix sort of the depths against torch's stable argsort: ties kept in id order (-0.0 ties +0.0),
+    negatives, a spread of octaves, and depths one ulp apart, in float64 too (no round trip through float32)."""
+    from mace_engine.render import native
+
+    gen = torch.Generator().manual_seed(2)
+    d = torch.cat([torch.rand(5000, generator=gen, dtype=dtype) * 50, torch.full((50,), 3.0, dtype=dtype),
+                   torch.tensor([0.0, -0.0, 0.0, -1.5, -1e-3, 1e30, 1e-30], dtype=dtype),
+                   torch.nextafter(torch.full((20,), 2.0, dtype=dtype), torch.tensor(3.0, dtype=dtype)),
+                   torch.full((20,), 2.0, dtype=dtype)])
+    d = d[torch.randperm(len(d), generator=gen)]
+    valid = torch.rand(len(d), generator=gen) < 0.8
+    ids = valid.nonzero().squeeze(1)
+    assert torch.equal(native._module.depth_order(d, valid), ids[torch.argsort(d[ids], stable=True)])
+    assert len(native._module.depth_order(d, torch.zeros_like(valid))) == 0
+
+
 def test_gradcheck_compiled_float64(native_built):
     """The C++ backward passes (projection and compositing) against finite differences."""
     g = scene(n=6, seed=1, degree=0)

@@ -1,6 +1,6 @@
-"""The compiled renderer: the fast path's projection (``native_project.cpp``), tile binning and compositing
-(``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's list with an early stop, at a
-time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
+"""The compiled renderer: the fast path's projection (``native_project.cpp``), tile binning (``native_bin.cpp``)
+and compositing (``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's list with an early
+stop, at a time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
 (``projection.project``, ``rasterize``) is the reference the tests hold it to.
 
 Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja), and cached under
@@ -20,7 +20,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SOURCES = [Path(__file__).with_name(f"native_{part}.cpp") for part in ("bindings", "composite", "project")]
+_SOURCES = [Path(__file__).with_name(f"native_{part}.cpp") for part in ("bindings", "bin", "composite", "project")]
 _module = None
 _failed: str | None = None  # why it is not built (or, where it was built without OpenMP, why not with it)
 _tried = False
@@ -103,6 +103,8 @@ class _NativeComposite(torch.autograd.Function):
         g_T = torch.zeros_like(T) if g_T is None else g_T
         per_entry = _module.composite_backward(means2d, conics, opac, colors, offsets, ids, width, height, tile, T,
                                                last, g_image.contiguous(), g_T.contiguous())
+        # summed here, not by the threads that wrote the rows, so it does not depend on how the tiles fell to them (a
+        # C++ sum a splat at a time, over each splat's entries, measured no faster than index_add_: session 66)
         grads = torch.zeros(len(opac), per_entry.shape[1], dtype=per_entry.dtype).index_add_(0, ids, per_entry)
         return grads[:, 0:2], grads[:, 2:5], grads[:, 5], grads[:, 6:], None, None, None, None, None
 
@@ -110,12 +112,12 @@ class _NativeComposite(torch.autograd.Function):
 def native_bin(means2d_N2: torch.Tensor, conics_N3: torch.Tensor, opacities_N: torch.Tensor, depths_N: torch.Tensor,
                valid_N: torch.Tensor, width: int, height: int, tile: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``rasterize.bin_tiles`` with its ellipse test, in C++: the valid splats' (tile, splat) entries sorted by
-    tile, front to back within a tile, as tile offsets (tiles + 1) into splat ids (E). No gradient."""
+    tile, front to back within a tile (the depth order a stable radix sort, in the depths' own dtype), as tile
+    offsets (tiles + 1) into splat ids (E). No gradient."""
     with torch.no_grad():
-        ids = torch.nonzero(valid_N).squeeze(1)
-        order = ids[torch.argsort(depths_N[ids], stable=True)]
+        order = _module.depth_order(depths_N.detach().contiguous(), valid_N.contiguous())
         return _module.bin_tiles(*(t.detach().float().contiguous() for t in (means2d_N2, conics_N3, opacities_N)),
-                                 order.contiguous(), width, height, tile)
+                                 order, width, height, tile)
 
 
 def native_composite(means2d_N2: torch.Tensor, conics_N3: torch.Tensor, opacities_N: torch.Tensor,

@@ -1,9 +1,10 @@
-// The compiled renderer's Python module: native_composite.cpp (binning, compositing) and native_project.cpp
-// (EWA projection), loaded by native.py.
+// The compiled renderer's Python module: native_bin.cpp (depth order, binning),
+// native_composite.cpp (compositing) and native_project.cpp (EWA projection), loaded by native.py.
 #include <torch/extension.h>
 
 #include <vector>
 
+torch::Tensor depth_order(torch::Tensor depths, torch::Tensor valid);
 std::vector<torch::Tensor> bin_tiles(torch::Tensor means, torch::Tensor conics, torch::Tensor opac,
                                      torch::Tensor order, int64_t width, int64_t height, int64_t tile);
 std::vector<torch::Tensor> composite_forward(torch::Tensor means, torch::Tensor conics, torch::Tensor opac,
@@ -22,6 +23,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
                                             torch::Tensor g_depths, torch::Tensor g_conics);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("depth_order", &depth_order, "valid splats' ids, nearest first (a stable radix sort)");
   m.def("bin_tiles", &bin_tiles, "(tile, splat) entries, sorted by tile then depth");
   m.def("composite_forward", &composite_forward, "tile compositing, forward");
   m.def("composite_backward", &composite_backward, "tile compositing, per-entry gradients");

@@ -1,26 +1,19 @@
-// Tile binning and compositing in C++: the same maths as rasterize.bin_tiles (its ellipse test) and
-// composite.py (splat_alphas + _blend, and _FusedComposite's backward), one pixel at a time along its tile's
-// depth-sorted list, tiles in parallel (OpenMP, dynamic). Built on first use by native.py
-// (torch.utils.cpp_extension); where it cannot be built the torch path draws instead.
+// Tile compositing in C++: the same maths as composite.py (splat_alphas + _blend, and _FusedComposite's
+// backward), one pixel at a time along its tile's depth-sorted list, tiles in parallel (OpenMP, dynamic). Built
+// on first use by native.py (torch.utils.cpp_extension); where it cannot be built the torch path draws instead.
 //
-// Inputs (contiguous; compositing in float32 or float64, binning in float32): means2d (N, 2) pixels (OpenCV:
-// the top-left pixel's centre is (0, 0)), conics (N, 3) the inverse 2D covariance (a, b, c), opacities (N),
-// colours (N, C); the (tile, splat) entries sorted by tile then depth, as tile offsets (T + 1) into splat ids
-// (E). Thresholds as composite.py: alpha < 1/255 or a
-// Mahalanobis^2 beyond 9 draws nothing, alpha is capped at 0.99, and a pixel stops before the splat that would
-// take its transmittance below 1e-4.
+// Inputs (contiguous, float32 or float64, one dtype): means2d (N, 2) pixels (OpenCV: the top-left pixel's centre
+// is (0, 0)), conics (N, 3) the inverse 2D covariance (a, b, c), opacities (N), colours (N, C); the (tile, splat)
+// entries native_bin.cpp gives, sorted by tile then depth, as tile offsets (T + 1) into splat ids (E). Thresholds:
+// native_constants.h.
 #include <torch/extension.h>
+
+#include "native_constants.h"
 
 #include <cmath>
 #include <vector>
 
 namespace {
-
-// double, cast to the dtype compared in, as torch casts composite.py's Python constants
-constexpr double kAlphaMin = 1.0 / 255.0;
-constexpr double kAlphaMax = 0.99;
-constexpr double kTMin = 1e-4;
-constexpr double kCutoff2 = 9.0;
 
 template <typename T>
 struct Views {
@@ -55,90 +48,6 @@ inline T maha2(const Views<T>& v, int64_t s, T px, T py, T& dx, T& dy) {
 }
 
 }  // namespace
-
-namespace {
-
-// The least of a*dx^2 + 2b*dx*dy + c*dy^2 over the box [dx_lo, dx_hi] x [dy_lo, dy_hi]: rasterize.ellipse_box_min.
-inline float box_min(float dx_lo, float dx_hi, float dy_lo, float dy_hi, float a, float b, float c) {
-  if (dx_lo <= 0 && dx_hi >= 0 && dy_lo <= 0 && dy_hi >= 0) return 0.0f;
-  auto q = [&](float dx, float dy) { return a * dx * dx + 2 * b * dx * dy + c * dy * dy; };
-  auto clamp = [](float x, float lo, float hi) { return std::min(std::max(x, lo), hi); };
-  float best = std::min(q(dx_lo, clamp(-b * dx_lo / c, dy_lo, dy_hi)), q(dx_hi, clamp(-b * dx_hi / c, dy_lo, dy_hi)));
-  best = std::min(best, q(clamp(-b * dy_lo / a, dx_lo, dx_hi), dy_lo));
-  return std::min(best, q(clamp(-b * dy_hi / a, dx_lo, dx_hi), dy_hi));
-}
-
-// The tiles splat s's visible ellipse meets (alpha >= 1/255 within the 3-sigma cut-off), in raster order, as
-// rasterize.bin_tiles tests them (the same margins, so rounding never drops a drawn pair). f(tile id) per tile.
-template <typename F>
-inline void tiles_of(const float* means, const float* conics, const float* opac, int64_t s, int64_t tile,
-                     int64_t tiles_x, int64_t tiles_y, F&& f) {
-  const float reach = std::min(2.0f * std::log(std::max(opac[s], 1e-30f) / float(kAlphaMin)), float(kCutoff2));
-  if (!(reach > 0.0f)) return;  // opacity below 1/255: draws nothing anywhere
-  const float mx = means[2 * s], my = means[2 * s + 1];
-  const float a = conics[3 * s], b = conics[3 * s + 1], c = conics[3 * s + 2];
-  const float det = std::max(a * c - b * b, 1e-30f);
-  const float ex = std::sqrt(reach * c / det) * 1.001f + 1e-3f, ey = std::sqrt(reach * a / det) * 1.001f + 1e-3f;
-  auto cell = [&](float v, int64_t n) {
-    return std::min<int64_t>(std::max<int64_t>(int64_t(std::floor(v / tile)), 0), n - 1);
-  };
-  const int64_t x0 = cell(mx - ex, tiles_x), x1 = cell(mx + ex, tiles_x);
-  const int64_t y0 = cell(my - ey, tiles_y), y1 = cell(my + ey, tiles_y);
-  const float limit = reach * 1.001f + 1e-3f;
-  for (int64_t ty = y0; ty <= y1; ++ty) {
-    const float dy_lo = float(ty * tile) - my;
-    for (int64_t tx = x0; tx <= x1; ++tx) {
-      const float dx_lo = float(tx * tile) - mx;
-      if (box_min(dx_lo, dx_lo + (tile - 1), dy_lo, dy_lo + (tile - 1), a, b, c) <= limit) f(ty * tiles_x + tx);
-    }
-  }
-}
-
-}  // namespace
-
-// The (tile, splat) entries of the splats ``order`` (front to back), sorted by tile with the depth order kept
-// within a tile: tile offsets (T + 1) into splat ids (E).
-std::vector<torch::Tensor> bin_tiles(torch::Tensor means, torch::Tensor conics, torch::Tensor opac,
-                                     torch::Tensor order, int64_t width, int64_t height, int64_t tile) {
-  TORCH_CHECK(means.scalar_type() == torch::kFloat32 && means.is_contiguous(), "means2d: contiguous float32");
-  TORCH_CHECK(conics.scalar_type() == torch::kFloat32 && conics.is_contiguous(), "conics: contiguous float32");
-  TORCH_CHECK(opac.scalar_type() == torch::kFloat32 && opac.is_contiguous(), "opacities: contiguous float32");
-  TORCH_CHECK(order.scalar_type() == torch::kInt64 && order.is_contiguous(), "order: contiguous int64");
-  const int64_t tiles_x = (width + tile - 1) / tile, tiles_y = (height + tile - 1) / tile, T = tiles_x * tiles_y;
-  const float* m = means.data_ptr<float>();
-  const float* q = conics.data_ptr<float>();
-  const float* o = opac.data_ptr<float>();
-  const int64_t* ord = order.data_ptr<int64_t>();
-  const int64_t M = order.size(0);
-  // 1. pairs per splat, 2. where each splat's pairs go, 3. the pairs, 4. a stable counting sort by tile
-  std::vector<int64_t> start(M + 1, 0);
-  at::parallel_for(0, M, 1024, [&](int64_t i0, int64_t i1) {
-    for (int64_t i = i0; i < i1; ++i) {
-      int64_t n = 0;
-      tiles_of(m, q, o, ord[i], tile, tiles_x, tiles_y, [&](int64_t) { ++n; });
-      start[i + 1] = n;
-    }
-  });
-  for (int64_t i = 0; i < M; ++i) start[i + 1] += start[i];
-  const int64_t E = start[M];
-  std::vector<int32_t> pair_tile(E);
-  at::parallel_for(0, M, 1024, [&](int64_t i0, int64_t i1) {
-    for (int64_t i = i0; i < i1; ++i) {
-      int64_t k = start[i];
-      tiles_of(m, q, o, ord[i], tile, tiles_x, tiles_y, [&](int64_t t) { pair_tile[k++] = int32_t(t); });
-    }
-  });
-  auto offsets = torch::zeros({T + 1}, order.options());
-  auto ids = torch::empty({E}, order.options());
-  int64_t* off = offsets.data_ptr<int64_t>();
-  int64_t* out = ids.data_ptr<int64_t>();
-  for (int64_t e = 0; e < E; ++e) ++off[pair_tile[e] + 1];
-  for (int64_t t = 0; t < T; ++t) off[t + 1] += off[t];
-  std::vector<int64_t> pos(off, off + T);
-  for (int64_t i = 0; i < M; ++i)
-    for (int64_t e = start[i]; e < start[i + 1]; ++e) out[pos[pair_tile[e]]++] = ord[i];
-  return {offsets, ids};
-}
 
 // Returns colour (H, W, C), final transmittance (H, W) and, per pixel, how many of its tile's entries it went
 // through before it stopped (H, W), which the backward starts from.
