@@ -397,6 +397,20 @@ def test_gradcheck_compiled_float64(native_built):
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+def test_an_edited_header_rebuilds_the_compiled_renderer(tmp_path, monkeypatch):
+    """torch rebuilds an extension when its sources or flags change, not its headers: the flag that carries the
+    headers' digest must change with them."""
+    from mace_engine.render import native
+
+    assert native.headers_flag().startswith("-DMACE_NATIVE_HEADERS=")
+    header = tmp_path / "native_constants.h"
+    header.write_text(native._HEADERS[0].read_text())
+    monkeypatch.setattr(native, "_HEADERS", [header])
+    before = native.headers_flag()
+    header.write_text(header.read_text().replace("kTMin = 1e-4", "kTMin = 2e-4"))
+    assert native.headers_flag() != before
+
+
 def test_compiled_renderer_can_be_turned_off():
     """``MACE_NATIVE=0``: nothing is built, the reason is said, and float32 renders composite in torch."""
     import subprocess

@@ -10,6 +10,7 @@ gradients, slower. ``MACE_NATIVE=0`` turns it off.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import sys
@@ -21,6 +22,7 @@ import torch
 log = logging.getLogger(__name__)
 
 _SOURCES = [Path(__file__).with_name(f"native_{part}.cpp") for part in ("bindings", "bin", "composite", "project")]
+_HEADERS = [Path(__file__).with_name("native_constants.h")]
 _module = None
 _failed: str | None = None  # why it is not built (or, where it was built without OpenMP, why not with it)
 _tried = False
@@ -41,7 +43,7 @@ def _load():
     for openmp in (["-fopenmp"], []):
         try:
             _module = load(name="mace_native_render", sources=[str(p) for p in _SOURCES],
-                           extra_cflags=["-O3", *openmp], extra_ldflags=openmp,
+                           extra_cflags=["-O3", *openmp, headers_flag()], extra_ldflags=openmp,
                            build_directory=str(_build_directory()), verbose=False)
         except Exception as exc:  # no compiler, no ninja, a failed build: the torch path still draws
             _failed = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
@@ -53,6 +55,13 @@ def _load():
         return _module
     log.warning("the compiled renderer could not be built (%s); rendering in torch, slower", _failed)
     return None
+
+
+def headers_flag() -> str:
+    """A define carrying a digest of the headers: torch rebuilds when the sources or the flags change, and it does
+    not read the headers, so an edited threshold would otherwise keep the old build."""
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in _HEADERS)).hexdigest()[:16]
+    return f"-DMACE_NATIVE_HEADERS={digest}"
 
 
 #: A build lock older than this was left by a killed build (a build takes about a minute); torch would wait on it

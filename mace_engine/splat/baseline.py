@@ -50,7 +50,7 @@ def optimise_scene(init: Gaussians, views: list[SplatView], cfg: SplatConfig,
     groups = [{"params": [means], "lr": 0.5 * scale, "base": 0.5 * scale}, {"params": [quats], "lr": 1e-3, "base": 1e-3},
               {"params": [log_s], "lr": 5e-3, "base": 5e-3}, {"params": [logit_o], "lr": 5e-2, "base": 5e-2},
               {"params": [sh], "lr": 2.5e-3 / C0, "base": 2.5e-3 / C0}]
-    # fused: one pass over each tensor, not one per term; on the town's 4.65M Gaussians 0.04 s a step, not 0.23-0.28
+    # fused: one pass over each tensor, not one per term; on the town's 4.65M Gaussians 0.03-0.06 s a step, not 0.23-0.44
     opt = torch.optim.Adam(groups, fused=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     native.available()  # a first build of the compiled renderer (about a minute) before the clock starts
