@@ -110,13 +110,14 @@ std::vector<torch::Tensor> bin_tiles(torch::Tensor means, torch::Tensor conics, 
   std::vector<std::vector<int32_t>> chunk_tiles(chunks);
   std::vector<int64_t> start(N + 1, 0);  // splat s's tiles are pair_tile[start[s]:start[s + 1]]
   at::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
-    for (int64_t c = c0; c < c1; ++c)
+    for (int64_t c = c0; c < c1; ++c) {
+      std::vector<int32_t>& list = chunk_tiles[c];
       for (int64_t s = first(c); s < first(c + 1); ++s) {
-        std::vector<int32_t>& list = chunk_tiles[c];
         const size_t before = list.size();
         if (listed[s]) tiles_of(m, q, o, s, tile, tiles_x, tiles_y, [&](int64_t t) { list.push_back(int32_t(t)); });
         start[s + 1] = int64_t(list.size() - before);
       }
+    }
   });
   for (int64_t s = 0; s < N; ++s) start[s + 1] += start[s];
   const int64_t E = start[N];
