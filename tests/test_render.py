@@ -215,29 +215,51 @@ def test_the_view_cull_keeps_every_gaussian_project_draws():
         assert (keep & ~valid).sum() < 3 * valid.sum()
 
 
-def test_a_culled_render_draws_what_the_whole_set_draws():
-    """The fast path renders only the Gaussians that could reach the view: the same image, alpha, depth and
-    gradients (zero for the rest) as rendering every one of them (the cull off)."""
+def test_the_compiled_view_cull_is_the_torch_mask(native_built):
+    """``could_be_visible(compiled=True)`` gives the torch code's mask, Gaussian for Gaussian, around a rotated
+    camera, in float64 and float32 (so it still holds every Gaussian the compiled projection draws)."""
     from mace_engine.render.projection import could_be_visible
 
-    g = wide_scene(seed=7)
     c2w, K, W, H = camera()
+    c2w[:3, :3] = torch.linalg.matrix_exp(torch.tensor([[0, -0.2, 0.1], [0.2, 0, -0.1], [-0.1, 0.1, 0]],
+                                                       dtype=torch.float64))
+    for dtype in (torch.float64, torch.float32):
+        w2c, K_ = torch.linalg.inv(c2w).to(dtype), K.to(dtype)
+        for seed in range(3):
+            g = wide_scene(n=20000, seed=seed, dtype=dtype)
+            keep = could_be_visible(g.means_N3, g.scales_N3, w2c, K_, W, H, compiled=True)
+            assert torch.equal(keep, could_be_visible(g.means_N3, g.scales_N3, w2c, K_, W, H))
+            valid = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_, W, H, compiled=True).valid_N
+            assert valid.sum() > 300 and not (valid & ~keep).any() and keep.float().mean() < 0.5
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_culled_render_draws_what_the_whole_set_draws(compiled, request):
+    """The fast path renders only the Gaussians that could reach the view: the same image, alpha, depth and
+    gradients (zero for the rest) as rendering every one of them (the cull off). In torch in float64, and
+    compiled in float32 (the cull's C++ mask, as the polish runs it); both through the cull's row gather."""
+    from mace_engine.render.projection import could_be_visible
+
+    if compiled:
+        request.getfixturevalue("native_built")
+    dtype = torch.float32 if compiled else torch.float64
+    g = wide_scene(seed=7, dtype=dtype)
+    c2w, K, W, H = camera(dtype=dtype)
     assert could_be_visible(g.means_N3, g.scales_N3, torch.linalg.inv(c2w), K, W, H).float().mean() < 0.5
     params = [g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3]
     for p in params:
         p.requires_grad_(True)
-    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    weights = torch.randn(H, W, 3, generator=torch.Generator().manual_seed(3), dtype=dtype)
     outs = []
     for cull in (True, False):
-        o = render(g, c2w, K, W, H, cull=cull)
+        o = render(g, c2w, K, W, H, cull=cull, compiled=compiled)
         grads = torch.autograd.grad((o.image_HW3 * weights).sum() + o.alpha_HW.sum() + o.depth_HW.sum(), params)
         outs.append((o, grads))
     (a, ga), (b, gb) = outs
     assert a.n_visible == b.n_visible > 50 and (a.alpha_HW > 0.5).float().mean() > 0.3
-    for x, y in ((a.image_HW3, b.image_HW3), (a.alpha_HW, b.alpha_HW), (a.depth_HW, b.depth_HW)):
-        torch.testing.assert_close(x, y, atol=1e-12, rtol=0)
-    for x, y in zip(ga, gb):
-        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-9)
+    # the same arithmetic on the same splats in the same order (the depth sort is stable): equal to the last bit
+    for x, y in ((a.image_HW3, b.image_HW3), (a.alpha_HW, b.alpha_HW), (a.depth_HW, b.depth_HW), *zip(ga, gb)):
+        assert torch.equal(x, y)
     assert (ga[0].abs().sum(-1) > 0).float().mean() < 0.5  # the culled ones' gradients are there, and zero
 
 

@@ -57,7 +57,7 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
     w2c = torch.eye(4, dtype=dtype)
     w2c[:3, :3], w2c[:3, 3] = R.T, -R.T @ t
     if cull and fast and not dense:
-        g = _in_view(g, w2c, K_33.to(dtype), width, height)
+        g = _in_view(g, w2c, K_33.to(dtype), width, height, compiled)
     p = project(g.means_N3, g.quats_N4, g.scales_N3, w2c, K_33.to(dtype), width, height, compiled=compiled)
     colors = eval_sh(g.sh_NK3, g.means_N3 - t)
     feats = torch.cat([colors, p.depths_N[:, None]], dim=1)  # depth rides along as a 4th channel
@@ -72,13 +72,34 @@ def render(g: Gaussians, c2w_44: torch.Tensor, K_33: torch.Tensor, width: int, h
     return RenderOutput(image, alpha, out[..., 3], int(p.valid_N.sum()))
 
 
-def _in_view(g: Gaussians, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int) -> Gaussians:
+def _in_view(g: Gaussians, w2c_44: torch.Tensor, K_33: torch.Tensor, width: int, height: int,
+             compiled: bool) -> Gaussians:
     """``g`` cut to the Gaussians that could draw a pixel of this view, where that is few enough to pay."""
     n = len(g.opacities_N)
-    keep_N = could_be_visible(g.means_N3, g.scales_N3, w2c_44, K_33, width, height)
+    keep_N = could_be_visible(g.means_N3, g.scales_N3, w2c_44, K_33, width, height, compiled=compiled)
     if n == 0 or int(keep_N.sum()) >= CULL_BELOW * n:
         return g
-    return select(g, keep_N.nonzero().squeeze(1))
+    fields = (g.means_N3, g.quats_N4, g.scales_N3, g.opacities_N, g.sh_NK3)
+    return Gaussians(*_GatherRows.apply(keep_N.nonzero().squeeze(1), *fields))
+
+
+class _GatherRows(torch.autograd.Function):
+    """Rows ``index_M`` of each tensor; their gradients copied back into zeros. For indices that are unique (a
+    mask's ``nonzero``), so the backward copies rows instead of accumulating them: 3.4M of 4.65M rows of the five
+    tensors, forward and backward, 0.27-0.29 s against indexing's 0.47 s (its backward ``index_put_`` with
+    accumulation), session 67."""
+
+    @staticmethod
+    def forward(ctx, index_M, *tensors):
+        ctx.save_for_backward(index_M)
+        ctx.shapes = [t.shape for t in tensors]
+        return tuple(t.index_select(0, index_M) for t in tensors)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        (index_M,) = ctx.saved_tensors
+        return (None, *(None if g is None or not need else g.new_zeros(shape).index_copy_(0, index_M, g)
+                        for g, shape, need in zip(grads, ctx.shapes, ctx.needs_input_grad[1:])))
 
 
 def select(g: Gaussians, index) -> Gaussians:

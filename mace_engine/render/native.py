@@ -1,6 +1,6 @@
-"""The compiled renderer: the fast path's projection (``native_project.cpp``), tile binning (``native_bin.cpp``)
-and compositing (``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's list with an early
-stop, at a time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
+"""The compiled renderer: the fast path's projection and view cull (``native_project.cpp``), tile binning
+(``native_bin.cpp``) and compositing (``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's
+list with an early stop, at a time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
 (``projection.project``, ``rasterize``) is the reference the tests hold it to.
 
 Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja), and cached under
@@ -167,3 +167,12 @@ def native_project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: to
     differentiable in the means, quaternions and scales (not the camera). ``constants``: the near plane, the
     low-pass (px^2) and the cut-off (sigmas), from ``projection``. Call only where ``available()``."""
     return _NativeProject.apply(means_N3, quats_N4, scales_N3, w2c_44, K_33, width, height, constants)
+
+
+def native_could_be_visible(means_N3: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor,
+                            width: int, height: int, constants: tuple[float, float, float]) -> torch.Tensor:
+    """``projection.could_be_visible``'s mask (N, bool) from C++, in one pass. ``constants`` as ``native_project``'s.
+    Call only where ``available()``."""
+    with torch.no_grad():
+        return _module.could_be_visible(means_N3.detach().contiguous(), scales_N3.detach().contiguous(),
+                                        w2c_44.detach(), K_33.detach(), width, height, *constants)

@@ -17,6 +17,8 @@ torch::Tensor composite_backward(torch::Tensor means, torch::Tensor conics, torc
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                            torch::Tensor w2c, torch::Tensor K, int64_t width, int64_t height,
                                            double near, double low_pass, double cutoff);
+torch::Tensor could_be_visible(torch::Tensor means, torch::Tensor scales, torch::Tensor w2c, torch::Tensor K,
+                               int64_t width, int64_t height, double near, double low_pass, double cutoff);
 std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor scales,
                                             torch::Tensor w2c, torch::Tensor K, int64_t width, int64_t height,
                                             double near, double low_pass, double cutoff, torch::Tensor g_means2d,
@@ -28,5 +30,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("composite_forward", &composite_forward, "tile compositing, forward");
   m.def("composite_backward", &composite_backward, "tile compositing, per-entry gradients");
   m.def("project_forward", &project_forward, "EWA projection, forward");
+  m.def("could_be_visible", &could_be_visible, "the view cull's mask");
   m.def("project_backward", &project_backward, "EWA projection, backward");
 }

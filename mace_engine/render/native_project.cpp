@@ -1,6 +1,7 @@
-// EWA projection in C++: projection.project's forward and its backward, one Gaussian at a time, in parallel.
-// projection.py is the reference (and passes the constants: near plane, low-pass, cut-off), native.py the
-// autograd glue. float32 and float64 (so the tests compare with torch in float64 too).
+// EWA projection in C++: projection.project's forward and its backward, and could_be_visible (the view cull's
+// mask), one Gaussian at a time, in parallel. projection.py is the reference (and passes the constants: near
+// plane, low-pass, cut-off), native.py the autograd glue. float32 and float64 (so the tests compare with torch in
+// float64 too).
 //
 // World frame: the engine's; the camera world-to-camera (R, t) in OpenCV axes (x right, y down, z forward), K in
 // OpenCV pixels. Quaternions (w, x, y, z), not necessarily unit; scales linear (standard deviations).
@@ -57,12 +58,18 @@ struct Local {
   bool front, ux_in, uy_in;
 };
 
+// projection._camera_frame for one centre: camera-frame position, in front of the near plane, z safe to divide by.
+template <typename T>
+inline void camera_frame(const Camera<T>& C, const T* mean, T* cam, bool& front, T& zs) {
+  for (int i = 0; i < 3; ++i)
+    cam[i] = C.R[3 * i] * mean[0] + C.R[3 * i + 1] * mean[1] + C.R[3 * i + 2] * mean[2] + C.t[i];
+  front = cam[2] > C.near;
+  zs = front ? cam[2] : T(1);
+}
+
 template <typename T>
 inline void local(const Camera<T>& C, const T* mean, const T* q, const T* s, Local<T>& L) {
-  for (int i = 0; i < 3; ++i)
-    L.cam[i] = C.R[3 * i] * mean[0] + C.R[3 * i + 1] * mean[1] + C.R[3 * i + 2] * mean[2] + C.t[i];
-  L.front = L.cam[2] > C.near;
-  L.zs = L.front ? L.cam[2] : T(1);
+  camera_frame(C, mean, L.cam, L.front, L.zs);
   const T rx = L.cam[0] / L.zs, ry = L.cam[1] / L.zs;
   L.ux = std::min(std::max(rx, C.ux_lo()), C.ux_hi());
   L.uy = std::min(std::max(ry, C.uy_lo()), C.uy_hi());
@@ -131,6 +138,40 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     });
   });
   return {means2d, depths, conics, radii, valid};
+}
+
+// projection.could_be_visible's mask (N): which Gaussians could draw a pixel, from their centres and scales only,
+// the same bound in one pass (the view cull runs it over the whole set every step).
+torch::Tensor could_be_visible(torch::Tensor means, torch::Tensor scales, torch::Tensor w2c, torch::Tensor K,
+                               int64_t width, int64_t height, double near, double low_pass, double cutoff) {
+  TORCH_CHECK(means.is_contiguous() && scales.is_contiguous(), "contiguous inputs");
+  const int64_t N = means.size(0);
+  auto keep = torch::empty({N}, means.options().dtype(torch::kBool));
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "could_be_visible", [&] {
+    using T = scalar_t;
+    const Camera<T> C = camera<T>(w2c, K, width, height, near, low_pass, cutoff);
+    const T* m = means.data_ptr<T>();
+    const T* s = scales.data_ptr<T>();
+    bool* k = keep.data_ptr<bool>();
+    at::parallel_for(0, N, 4096, [&](int64_t i0, int64_t i1) {
+      for (int64_t i = i0; i < i1; ++i) {
+        T cam[3], zs;
+        bool front;
+        camera_frame(C, m + 3 * i, cam, front, zs);
+        const T ux = std::min(std::max(cam[0] / zs, C.ux_lo()), C.ux_hi());
+        const T uy = std::min(std::max(cam[1] / zs, C.uy_lo()), C.uy_hi());
+        const T j_frob2 = (C.fx * C.fx * (1 + ux * ux) + C.fy * C.fy * (1 + uy * uy)) / (zs * zs);
+        const T* si = s + 3 * i;
+        // + sqrt(0.1): project clamps its discriminant there; summed in projection.py's order
+        const T ss = si[0] * si[0] + si[1] * si[1] + si[2] * si[2];
+        const T bound = j_frob2 * ss + T(2) * C.low_pass + std::sqrt(T(0.1));
+        const T r = std::ceil(C.cutoff * std::sqrt(bound)) + 1;  // + 1: float rounding at the edge
+        const T u = C.fx * cam[0] / zs + C.cx, v = C.fy * cam[1] / zs + C.cy;
+        k[i] = front && u + r >= 0 && u - r <= T(width - 1) && v + r >= 0 && v - r <= T(height - 1);
+      }
+    });
+  });
+  return keep;
 }
 
 // d/d means (N, 3), quats (N, 4), scales (N, 3) from d/d means2d, depths, conics, through the same branches as

@@ -98,13 +98,17 @@ def project(means_N3: torch.Tensor, quats_N4: torch.Tensor, scales_N3: torch.Ten
 
 
 def could_be_visible(means_N3: torch.Tensor, scales_N3: torch.Tensor, w2c_44: torch.Tensor, K_33: torch.Tensor,
-                     width: int, height: int) -> torch.Tensor:
+                     width: int, height: int, compiled: bool = False) -> torch.Tensor:
     """A superset of what ``project`` marks valid, at a fraction of its cost (no gradient, no covariance): which
     Gaussians could draw a pixel. A big scene's view sees a part of them (the default town's merged set, 4.65M: a
     median 24 % a view), and ``project`` with its backward is what costs. Bound: the 2D covariance's largest
     eigenvalue is at most its trace, ||J R M||_F^2 + 2 LOW_PASS_PX2 <= ||J||_F^2 sum(s^2) + 2 LOW_PASS_PX2 (R and
     the quaternion's rotation keep norms), with J the same clamped Jacobian; so this radius is never smaller than
-    ``project``'s (the tests check it)."""
+    ``project``'s (the tests check it). ``compiled``: the same mask from C++ in one pass (``native``; 0.06 s for 4.65M
+    Gaussians against this code's 0.19 s, session 67), where ``native.available()``."""
+    if compiled:
+        return native.native_could_be_visible(means_N3, scales_N3, w2c_44, K_33, width, height,
+                                              (NEAR, LOW_PASS_PX2, CUTOFF_SIGMA))
     with torch.no_grad():
         cam_N3, zs, keep, ux, uy = _camera_frame(means_N3, w2c_44, K_33, width, height)
         fx, fy, cx, cy = K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]
