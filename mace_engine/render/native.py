@@ -1,7 +1,8 @@
 """The compiled renderer: the fast path's projection and view cull (``native_project.cpp``), tile binning
 (``native_bin.cpp``) and compositing (``native_composite.cpp``) in C++, one Gaussian, or one pixel along its tile's
-list with an early stop, at a time, instead of torch's elementwise passes and padded (tiles, pixels, splats) tensors. The torch code
-(``projection.project``, ``rasterize``) is the reference the tests hold it to.
+list with an early stop, at a time, instead of torch's elementwise passes and padded (tiles, pixels, splats)
+tensors. The torch code (``projection.project``, ``could_be_visible``, ``rasterize``) is the reference the tests
+hold it to.
 
 Built on first use with ``torch.utils.cpp_extension`` (a C++ compiler and ninja), and cached under
 ``TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``, a folder per torch and Python version. Where it cannot
