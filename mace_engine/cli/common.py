@@ -73,7 +73,7 @@ def add_mapping_options(p: argparse.ArgumentParser, decoder: bool = True) -> Non
     p.add_argument("--overlap", type=float, default=d.overlap,
                    help="MACE: an expert also trains on the other regions' mapping frames whose distance to its "
                         "region's centre is at most (1 + OVERLAP) times the distance to their own; 0 = disjoint "
-                        f"regions (default {d.overlap:g})")
+                        f"regions; measured no gain on either town (default {d.overlap:g})")
     p.add_argument("--shared-start", type=float, default=d.shared_start, metavar="F",
                    help="MACE: spend this share of the experts' steps first on one head over every mapping frame, "
                         "which each expert then starts from; 0 = experts from random weights. 0.5 helps small budgets "

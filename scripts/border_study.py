@@ -1,0 +1,72 @@
+"""Are the queries the gate sends astray near a region's border? Reads a `mace bench localization` JSON and the
+MACE map it evaluated (no localization runs): per test query, the region of its nearest mapping camera (the
+routing ground truth, as the bench counts it), the expert the gate routed it to, and the border overlap
+(`mace map --overlap R`) at which the routed expert would have trained on that nearest camera's frame
+(R = d(camera, routed centre) / d(camera, own centre) - 1; 0 for its own region), and its margin: how much
+nearer that camera is to its own region's centre than to the next one.
+
+    .venv/bin/python scripts/border_study.py BENCH.json MACE.mace DATA [--rows MACE,Poker] [--overlaps 0.25,0.5,1]
+
+Prints the queries the first row does not put within 25 cm / 2 deg where the second does, with their R, and how
+many of them each overlap would cover; then the same counts for every misrouted query. Distances in the
+capture's unit, camera centres from camera-to-world poses.
+"""
+import argparse
+import json
+
+import numpy as np
+
+from mace_engine.data import load_capture
+from mace_engine.model.mapfile import load_map
+from mace_engine.train.partition import nearest_camera
+
+
+def within(f) -> bool:
+    return bool(f["localized"] and f["t_err_cm"] is not None and f["t_err_cm"] <= 25 and f["r_err_deg"] <= 2)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("bench")
+    p.add_argument("map")
+    p.add_argument("data")
+    p.add_argument("--rows", default="MACE,Poker")
+    p.add_argument("--overlaps", default="0.25,0.5,1")
+    args = p.parse_args()
+    a, b = args.rows.split(",")
+    overlaps = [float(x) for x in args.overlaps.split(",")]
+    frames = json.load(open(args.bench))["frames"]
+    cams = load_map(args.map).scene["mapping_cameras"]
+    pos_M3 = np.array([np.array(c["c2w"])[:3, 3] for c in cams])
+    cluster_M = np.array([c["cluster"] for c in cams])
+    K = int(cluster_M.max()) + 1
+    centres_K3 = np.stack([pos_M3[cluster_M == k].mean(axis=0) for k in range(K)])
+    truth = {f.name: f.c2w_44[:3, 3] for f in load_capture(args.data).split("test")}
+    by_a = {f["name"]: f for f in frames[a]}
+    by_b = {f["name"]: f for f in frames[b]}
+    names = sorted(by_a)
+    q_Q3 = np.stack([truth[n] for n in names])
+    cam_Q, dist_Q = nearest_camera(pos_M3, q_Q3)
+    rows = []
+    for n, m, d in zip(names, cam_Q, dist_Q):
+        fa, fb = by_a[n], by_b[n]
+        home, routed = int(cluster_M[m]), int(fa["routed_expert"])
+        d_K = np.linalg.norm(centres_K3 - pos_M3[m], axis=1)
+        rows.append({"name": n, "home": home, "routed": routed, "poker": int(fb["expert"]) if fb.get("expert") is not None else -1,
+                     "R": float(d_K[routed] / d_K[home] - 1.0), "cam_dist": float(d),
+                     "border_m": float(np.sort(d_K)[1] - d_K[home]) if K > 1 else np.inf,
+                     "a_ok": within(fa), "b_ok": within(fb)})
+    astray = [r for r in rows if r["b_ok"] and not r["a_ok"]]
+    print(f"{len(rows)} queries; {a} within 25 cm / 2 deg {sum(r['a_ok'] for r in rows)}, {b} {sum(r['b_ok'] for r in rows)}; "
+          f"misrouted (not the nearest camera's region) {sum(r['routed'] != r['home'] for r in rows)}")
+    print(f"\nwhere {b} is within and {a} is not ({len(astray)}):")
+    print("query                 home routed poker      R  margin")
+    for r in astray:
+        print(f"{r['name']:22s} {r['home']:4d} {r['routed']:6d} {r['poker']:5d} {r['R']:6.2f} {r['border_m']:8.1f}")
+    for label, group in ((f"{b} within, {a} not", astray), ("misrouted", [r for r in rows if r["routed"] != r["home"]])):
+        covered = ", ".join(f"R {o:g}: {sum(r['R'] <= o for r in group)}" for o in overlaps)
+        print(f"{label}: {len(group)}; the routed expert trains on the nearest camera's frame at {covered}")
+
+
+if __name__ == "__main__":
+    main()
